@@ -97,3 +97,30 @@ def unknown_option(kind: str, name: str, choices: Iterable[str]) -> UnknownOptio
     return UnknownOptionError(
         f"unknown {kind} {name!r}{closest(name, choices)}; expected one of {', '.join(choices)}"
     )
+
+
+class UnreachableGoalError(ParameterError):
+    """A task-space goal that inverse kinematics did not reach from any of its starts
+    (:class:`slmpc.kinematics.InverseKinematics`): out of the arm's workspace or beyond
+    its joint limits (or, the search being local, a reachable goal every start missed).
+    The message gives the goal and the closest distance reached.
+
+    Attributes
+    ----------
+    closest_distance : float
+        Position error [m] of the best configuration found.
+    q : (n,) array or None
+        That configuration.
+    goal : (3,) array or None
+        The goal position [m].
+    orientation_error : float or None
+        Orientation error [rad] of ``q`` when an orientation was asked for, else None.
+    """
+
+    def __init__(self, message: str, closest_distance: float = float("nan"), q=None, goal=None,
+                 orientation_error: float | None = None):
+        super().__init__(message)
+        self.closest_distance = float(closest_distance)
+        self.q = q
+        self.goal = goal
+        self.orientation_error = orientation_error
