@@ -121,7 +121,7 @@ def test_compiled_condensing_equals_matrix_power_condensing():
     problem = random_problem(rng, J=4, ns=3, nb=2, H=11, S=4, pad=True)
     cq = condense(problem)
     m = problem.model
-    P, q, const = kernels.condense_blocks(m.Ad, m.Bd, m.cd, problem.x0, problem.x_ref, problem.u_ref, problem.Q,
+    P, q, const = kernels.condense_blocks(m.Ad, m.Bd, m.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q,
                                           problem.R, problem.Q_f, segment_layout(11, 4)[0], 4)
     np.testing.assert_allclose(P, cq.P, rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(q, cq.q, rtol=1e-12, atol=1e-10)

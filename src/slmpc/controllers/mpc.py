@@ -51,9 +51,10 @@ import time
 import numpy as np
 
 from .._validate import as_array, as_state, checked_keywords, positive_float, positive_int
-from ..errors import (ArgumentTypeError, NonFiniteStateError, ParameterError, SolverError, unknown_keyword,
-                      unknown_option)
+from ..errors import (ArgumentTypeError, NonFiniteModelError, NonFiniteStateError, ParameterError, SolverError,
+                      unknown_keyword, unknown_option)
 from ..models.base import Model
+from ..reference import Reference
 from ..problem import OCP, LinearProblem, shift_segments
 from ..solvers import SolveResult, Status, solver_class, solver_options, solvers_for
 from .records import StepRecord
@@ -319,8 +320,11 @@ class MPC:
         return self.ocp.transcribe(self.data, x, x_goal, u_start)
 
     # ------------------------------------------------------------------------------------
+    #: :func:`slmpc.simulate` hands it a :class:`~slmpc.reference.Reference` and the time
+    supports_reference = True
+
     @checked_keywords
-    def step(self, x, x_goal) -> np.ndarray:
+    def step(self, x, x_goal, t: float | None = None) -> np.ndarray:
         """The input to apply for the next ``dt``.
 
         Parameters
@@ -328,8 +332,13 @@ class MPC:
         x : (nx,) array, or (ny,) with an estimator
             Measured state; with an ``estimator``, its measurement (the joint angles
             by default). NaN/inf: see ``on_invalid_state``.
-        x_goal : (nx,) array
-            Goal state (finite).
+        x_goal : (nx,) array or Reference
+            Goal state (finite), or a :class:`~slmpc.reference.Reference` to track:
+            the prediction then follows it over the horizon
+            (:meth:`~slmpc.problem.ocp.OCP.reference_window`).
+        t : float, optional
+            The step's time on the reference [s]; default ``steps * dt`` (the time
+            since the last :meth:`reset`). Ignored for a fixed goal.
 
         Returns
         -------
@@ -347,8 +356,8 @@ class MPC:
             ``x`` not finite, with ``on_invalid_state="raise"``.
         """
         nx = self.ocp.model.nx
-        x_goal = as_array(x_goal, "x_goal", (nx,))
         t0 = time.perf_counter()
+        x_goal, window = self._goal(x_goal, t)
         try:
             x = as_state(x, "x", nx) if self.estimator is None else as_state(x, "y", self.estimator.ny)
         except NonFiniteStateError as exc:
@@ -361,8 +370,10 @@ class MPC:
         t1 = t0
         with np.errstate(all="ignore"):
             try:
+                if window is False:
+                    raise NonFiniteModelError("the reference window could not be computed at this time")
                 x, disturbance = self._estimate(x)
-                result, t1 = self._solve(x, x_goal, t0, disturbance)
+                result, t1 = self._solve(x, x_goal, t0, disturbance, window)
             except NUMERICAL_FAILURES as exc:
                 failure = f"{type(exc).__name__}: {exc}"
             except Exception as exc:  # noqa: BLE001 - never a bad command; reported, logged, or re-raised
@@ -394,8 +405,10 @@ class MPC:
         exact QP on time-invariant blocks without an estimator, with ``split=True``
         (otherwise :meth:`~slmpc.controllers.mpc.MPC.feedback` runs :meth:`~slmpc.controllers.mpc.MPC.step`).
         """
-        x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
         self._prepared = None
+        if isinstance(x_goal, Reference):  # a moving goal: the next step is prepared by step itself
+            return False
+        x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
         if not self.split or self.estimator is not None or self.solver_name != "qp" or self.last_result is None \
                 or self.last_result.x_pred is None or self.ocp.coupling_iterations:
             return False
@@ -414,13 +427,15 @@ class MPC:
         return self._prepared is not None
 
     @checked_keywords
-    def feedback(self, x, x_goal) -> np.ndarray:
+    def feedback(self, x, x_goal, t: float | None = None) -> np.ndarray:
         """The step's command from a measurement, after :meth:`~slmpc.controllers.mpc.MPC.prepare`: only the QP is
         solved (the latency from measurement to command); without a prepared step (or
         for another goal) this is :meth:`~slmpc.controllers.mpc.MPC.step`. Same guarantees and records as
         :meth:`~slmpc.controllers.mpc.MPC.step`."""
         prepared = getattr(self, "_prepared", None)
         self._prepared = None
+        if isinstance(x_goal, Reference):
+            return self.step(x, x_goal, t)
         x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
         if prepared is None or prepared[0] != x_goal.tobytes():
             return self.step(x, x_goal)
@@ -442,6 +457,21 @@ class MPC:
         self.last_result = result
         return self._finish(u, result, result.status, result.message + " (prepared)", t0, t0)
 
+    def _goal(self, x_goal, t):
+        """``(x_goal (nx,), window)``: a fixed goal and no window, or a reference's
+        point now and its window over the horizon (``False`` when the model failed
+        on it: the step falls back)."""
+        if not isinstance(x_goal, Reference):
+            return as_array(x_goal, "x_goal", (self.ocp.model.nx,)), None
+        x_goal.check_model(self.ocp.model)
+        t = self.steps * self.ocp.dt if t is None else float(as_array(t, "t", ()))
+        try:
+            with np.errstate(all="ignore"):
+                window = self.ocp.reference_window(self.data, x_goal, t)
+            return window[0][0], window
+        except NUMERICAL_FAILURES:
+            return x_goal.states(self.ocp.model, [t])[0][0], False
+
     def _estimate(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(x, d)``: the measured state and no disturbance, or the estimator's."""
         if self.estimator is None:
@@ -458,14 +488,17 @@ class MPC:
         return self.estimate.x, (self.estimate.d if self.estimate.d.size else None)
 
     def _solve(self, x: np.ndarray, x_goal: np.ndarray, t0: float,
-               disturbance: np.ndarray | None = None) -> tuple[SolveResult, float]:
+               disturbance: np.ndarray | None = None, window=None) -> tuple[SolveResult, float]:
         """Transcribe and solve one step; ``(result, time the transcription ended)``."""
-        u_start = self._u_prev if self._u_prev is not None else self.goal_input(x_goal)
+        if self._u_prev is not None:
+            u_start = self._u_prev
+        else:
+            u_start = self.goal_input(x_goal) if window is None else window[1][0]
         guess = None
         if self.ocp.linearize_along == "trajectory" and self.last_result is not None \
                 and self.last_result.x_pred is not None:
             guess = (self.last_result.x_pred, self.last_result.u)
-        problem = self.ocp.transcribe(self.data, x, x_goal, u_start, disturbance, guess)
+        problem = self.ocp.transcribe(self.data, x, x_goal, u_start, disturbance, guess, window)
         t1 = time.perf_counter()
         previous = self.last_result.blocks if self.last_result is not None else None
         warm = self.ocp.shift(self.data, previous)

@@ -204,6 +204,35 @@ class Model(ABC):
             return np.arange(n)
         return np.arange(self.nx)
 
+    @property
+    def velocity_indices(self) -> np.ndarray:
+        """``(n,)`` int array: the state indices that are joint velocities (the
+        ``n`` states after the positions of a model with ``x = [q, q', ...]``), empty
+        for a model without joints."""
+        n = getattr(self, "n", None)
+        if n is not None and self.nx >= 2 * n and np.array_equal(self.position_indices, np.arange(n)):
+            return np.arange(n, 2 * n)
+        return np.arange(0)
+
+    def tracking_input(self, x_r: np.ndarray, xdot_r: np.ndarray) -> np.ndarray:
+        """``(nu,)``: the input that makes the model follow a reference, ``f(x_r, u) = xdot_r``.
+
+        The least-squares solution on the factorization ``f = A x + B u + c`` at
+        ``x_r`` (``(nx,)``; its rate ``xdot_r`` ``(nx,)``): rows the input does not
+        reach (the positions' rates) drop out, so for a rigid arm it is the inverse
+        dynamics ``D q'' + C q' + F_v q' + g``, under an inner PD the command whose PD
+        torque is that, for a soft arm the pressures that hold its reference pressures
+        (the reference's rate of those is zero). ``xdot_r = 0`` gives
+        :meth:`equilibrium_input`. Clipped to the input bounds.
+        """
+        x_r = np.asarray(x_r, dtype=float)
+        A, B, c = self.factorized(x_r)
+        rhs = np.asarray(xdot_r, dtype=float) - (A @ x_r + c)
+        if not (np.all(np.isfinite(B)) and np.all(np.isfinite(rhs))):
+            raise NonFiniteModelError(f"the factorized model of {self.name!r} is not finite at the reference")
+        u, *_ = np.linalg.lstsq(B, rhs, rcond=None)
+        return self.clip_input(u)
+
     def goal_state(self, q) -> np.ndarray:
         """``(nx,)``: the state at rest at joint positions ``q`` (``(np,)``).
 

@@ -124,6 +124,14 @@ class InnerPD(Model):
         q = np.asarray(x_goal, dtype=float)[: self.n]
         return self.clip_input(q + (self.arm.gravity(q) - self._g_hat(q)) / self.kp)
 
+    def tracking_input(self, x_r, xdot_r):
+        """The command whose PD torque is the arm's inverse dynamics along the reference:
+        ``q + K_p^-1 (tau_id + K_d q' - g_hat(q))`` (clipped to the bounds)."""
+        x_r = np.asarray(x_r, dtype=float)
+        q, qd = x_r[: self.n], x_r[self.n :]
+        tau = self.arm.mass_matrix(q) @ np.asarray(xdot_r, dtype=float)[self.n :] + self.arm.bias(q, qd)
+        return self.clip_input(q + (tau + self.kd * qd - self._g_hat(q)) / self.kp)
+
     def joint_force_input(self, x) -> np.ndarray:
         """The arm's: a joint torque adds to the torque the PD applies."""
         return self.arm.joint_force_input(x)

@@ -126,6 +126,14 @@ class RigidArm(Model):
         """The torque holding ``q_goal`` at rest: ``g(q_goal)`` (clipped to the bounds)."""
         return self.clip_input(self.gravity(np.asarray(x_goal, dtype=float)[: self.n]))
 
+    def tracking_input(self, x_r, xdot_r):
+        """Inverse dynamics along the reference: ``D(q) q'' + C(q, q') q' + F_v q' + g(q)``
+        at ``x_r = [q, q']`` with ``q''`` from ``xdot_r`` (clipped to the bounds)."""
+        n = self.n
+        x_r, xdot_r = np.asarray(x_r, dtype=float), np.asarray(xdot_r, dtype=float)
+        q, qd = x_r[:n], x_r[n:]
+        return self.clip_input(self.mass_matrix(q) @ xdot_r[n:] + self.bias(q, qd))
+
     def joint_force_from(self, x, factorization) -> np.ndarray:
         """``B`` itself: a joint torque enters as the input torque does."""
         return factorization[1]

@@ -40,6 +40,8 @@ class LTVProblem(StepProblem):
     Q, Q_f : (1, nx, nx) arrays; R : (1, nu, nu) array
     horizon, segments, nx, nu : int
     u_start : (nu,) array or None
+    x_path : (1, H + 1, nx) array or None; u_path : (1, H, nu) array or None
+        Tracking: the reference of each prediction step.
     """
 
     As: np.ndarray
@@ -58,6 +60,8 @@ class LTVProblem(StepProblem):
     nx: int
     nu: int
     u_start: np.ndarray | None = None
+    x_path: np.ndarray | None = None
+    u_path: np.ndarray | None = None
     coupled = None
     iterations = 0
     n_blocks = 1
@@ -73,14 +77,14 @@ class LTVProblem(StepProblem):
         X = np.empty((self.horizon + 1, 1, P, self.nx))
         X[0, 0] = x
         cost = np.zeros(P)
-        xr, ur, Q, R = self.x_ref[0], self.u_ref[0], self.Q[0], self.R[0]
+        xs, us, Q, R = self.x_refs[0], self.u_refs[0], self.Q[0], self.R[0]
         for k, s in enumerate(self.seg):
             u = U[0, :, s, :]
-            e, v = x - xr, u - ur
+            e, v = x - xs[min(k, len(xs) - 1)], u - us[min(k, len(us) - 1)]
             cost += np.einsum("pi,pi->p", e @ Q, e) + np.einsum("pi,pi->p", v @ R, v)
             x = x @ self.As[k].T + u @ self.Bs[k].T + self.cs[k]
             X[k + 1, 0] = x
-        e = x - xr
+        e = x - xs[-1]
         cost += np.einsum("pi,pi->p", e @ self.Q_f[0], e)
         return cost[None], X
 
@@ -100,23 +104,21 @@ class LTVProblem(StepProblem):
         n = S * nu
         seg = self.seg
         Q, R, Qf = self.Q[0], self.R[0], self.Q_f[0]
-        xr, ur = self.x_ref[0], self.u_ref[0]
+        xs, us = self.x_refs[0], self.u_refs[0]
         G = np.zeros((nx, n))
         f = self.x0[0].copy()
         P = np.zeros((n, n))
         q = np.zeros(n)
         const = 0.0
         for k in range(H):
+            e = f - xs[min(k, len(xs) - 1)]
             if k:  # stage cost of x_k (x_0 is fixed: a constant)
-                e = f - xr
                 QG = Q @ G
                 P += 2.0 * G.T @ QG
                 q += 2.0 * QG.T @ e
-                const += float(e @ Q @ e)
-            else:
-                e = f - xr
-                const += float(e @ Q @ e)
+            const += float(e @ Q @ e)
             s = seg[k]
+            ur = us[min(k, len(us) - 1)]
             cols = slice(s * nu, (s + 1) * nu)
             P[cols, cols] += 2.0 * R
             q[cols] -= 2.0 * R @ ur
@@ -124,7 +126,7 @@ class LTVProblem(StepProblem):
             G = self.As[k] @ G
             G[:, cols] += self.Bs[k]
             f = self.As[k] @ f + self.cs[k]
-        e = f - xr
+        e = f - xs[-1]
         QG = Qf @ G
         P += 2.0 * G.T @ QG
         q += 2.0 * QG.T @ e

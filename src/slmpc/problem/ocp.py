@@ -26,7 +26,7 @@ import numpy as np
 
 from .._validate import bounds_pair, positive_float, positive_int, weight_matrix
 from ..discretization import DISCRETIZATIONS, DiscreteBlocks
-from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, unknown_option
+from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, ShapeError, unknown_option
 from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
 from ..linearization.blocks import BlockIndex, full_block, partition_blocks
@@ -202,8 +202,45 @@ class OCP:
         require_finite("the model's equilibrium under the disturbance", x_target=x_t, u_target=u_t)
         return np.asarray(x_t, dtype=float), u_t
 
+    def reference_window(self, data: OCPData, reference, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_path (H + 1, nx), u_path (H, nu))``: a :class:`~slmpc.reference.Reference`
+        over the horizon of the step at time ``t`` [s].
+
+        Step ``k`` aims at the reference state at ``t + k dt`` (positions, velocities,
+        :meth:`Model.goal_state <slmpc.models.base.Model.goal_state>` elsewhere) with
+        the input that follows it there (the reference's feed-forward, or
+        :meth:`Model.tracking_input <slmpc.models.base.Model.tracking_input>`),
+        clipped to the bounds. Points on the grid ``t = i dt`` are computed once per
+        reference and kept in ``data`` (a step then computes one new point).
+        """
+        model, H, dt = self.model, self.horizon, self.dt
+        cache = data.reference_cache
+        if cache is None or cache[0] is not reference:
+            reference.check_model(model)
+            cache = data.reference_cache = (reference, {})
+        points = cache[1]
+        i0 = round(t / dt)
+        on_grid = abs(t - i0 * dt) <= 1e-9 * max(1.0, abs(t))
+        keys = range(i0, i0 + H + 1)
+        if not on_grid or any(k not in points for k in keys):
+            times = t + dt * np.arange(H + 1) if not on_grid else dt * np.asarray([k for k in keys if k not in points])
+            x_r, xdot_r = reference.states(model, times)
+            u_ff = reference.sample(times)[3]
+            u_r = np.clip(u_ff, self.u_min, self.u_max) if u_ff is not None else \
+                np.array([model.tracking_input(xk, xdk) for xk, xdk in zip(x_r, xdot_r)])
+            require_finite("the reference", x_path=x_r, u_path=u_r)
+            if not on_grid:
+                return x_r, u_r[:H]
+            if len(points) > 100_000:  # a very long run: forget the past
+                points.clear()
+            for k, xk, uk in zip((k for k in keys if k not in points), x_r, u_r):
+                points[k] = (xk, uk)
+        x_path = np.array([points[k][0] for k in keys])
+        u_path = np.array([points[k][1] for k in keys[:-1]])
+        return x_path, u_path
+
     def transcribe(self, data: OCPData, x: np.ndarray, x_goal: np.ndarray, u_start: np.ndarray | None = None,
-                   disturbance: np.ndarray | None = None, guess=None):
+                   disturbance: np.ndarray | None = None, guess=None, reference=None):
         """The step problem at the measured state ``x`` (step (i) of section 3.4).
 
         Parameters
@@ -223,6 +260,12 @@ class OCP:
             ``(x_pred (H + 1, nx), U (S, nu))``: the last step's plan, for
             ``linearize_along="trajectory"`` (without one the step is linearized at
             ``x`` as usual).
+        reference : tuple, optional
+            ``(x_path (H + 1, nx), u_path (H, nu))`` from :meth:`reference_window`:
+            tracking; each prediction step aims at its own point (``x_goal`` is then
+            ignored: the path's last point is the terminal goal). Under a
+            disturbance the whole path is shifted by the correction of the target
+            at its last point.
 
         Returns
         -------
@@ -234,24 +277,49 @@ class OCP:
             The linearization or its discretization holds NaN or infinity (the stage
             and matrix are named).
         """
-        x_goal, u_goal = self.target(data, x_goal, disturbance)
+        path = None
+        if reference is None:
+            x_goal, u_goal = self.target(data, x_goal, disturbance)
+        else:
+            path = self._path(reference, disturbance)
+            x_goal, u_goal = path[0][-1], path[1][-1]
         if u_start is None:
-            u_start = u_goal
+            u_start = u_goal if path is None else path[1][0]
         if self.nonlinear:
             model = self.model if disturbance is None else Disturbed(self.model, disturbance)
             return NonlinearProblem(model, self.dt, self.integrator, x, x_goal, u_goal[None], self.Q, self.R,
                                     self.Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
-                                    self.model.nx, self.model.nu, u_start)
+                                    self.model.nx, self.model.nu, u_start, *_one_block(path))
         if self.linearize_along == "trajectory" and guess is not None:
-            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess)
+            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess, path)
         disc = self.discrete_model(data, x, u_start, disturbance)
         idx = data.index
-        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance) if self.coupling_iterations else None
+        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance, path) \
+            if self.coupling_iterations else None
+        blocks = (None, None) if path is None else \
+            (idx.gather_state(path[0]).transpose(1, 0, 2).copy(), idx.gather_input(path[1]).transpose(1, 0, 2).copy())
         return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
                              data.Q, data.R, data.Q_f, data.lo, data.hi, self.horizon, self.segments,
-                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations)
+                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks)
 
-    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess):
+    def _path(self, reference, disturbance):
+        """A reference window, checked, and shifted under a disturbance by the target's
+        correction at its last point (exact for a path that ends at rest)."""
+        x_path, u_path = (np.asarray(a, dtype=float) for a in reference)
+        H, nx, nu = self.horizon, self.model.nx, self.model.nu
+        if x_path.shape != (H + 1, nx) or u_path.shape != (H, nu):
+            raise ShapeError(f"reference must be (x_path ({H + 1}, {nx}), u_path ({H}, {nu})), got "
+                             f"{x_path.shape} and {u_path.shape}")
+        if disturbance is not None:
+            x_end = x_path[-1]
+            x_t, u_t = self.model.equilibrium(x_end, disturbance)
+            u_0 = self.model.equilibrium(x_end)[1]
+            x_path = x_path + (np.asarray(x_t, dtype=float) - x_end)
+            u_path = np.clip(u_path + (np.asarray(u_t, dtype=float) - u_0), self.u_min, self.u_max)
+            require_finite("the reference under the disturbance", x_path=x_path, u_path=u_path)
+        return x_path, u_path
+
+    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess, path=None):
         """The LTV step problem along the last plan shifted by one step (:mod:`.ltv`)."""
         from .ltv import LTVProblem
 
@@ -278,9 +346,9 @@ class OCP:
         data.factorization = None
         return LTVProblem(Ad, Bd, cd, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
                           self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
-                          u_start)
+                          u_start, *_one_block(path))
 
-    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance) -> LinearProblem:
+    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, path=None) -> LinearProblem:
         """The step on the full Fixed-State model (one block), from the factorization the
         Coupled-Torque transcription just made."""
         _, factorization = data.factorization
@@ -295,7 +363,7 @@ class OCP:
                               self.dt, self.discretization)
         return LinearProblem(disc, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
                              self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
-                             self.segments, self.model.nx, self.model.nu, u_start)
+                             self.segments, self.model.nx, self.model.nu, u_start, None, 0, *_one_block(path))
 
     def discrete_model(self, data: OCPData, x: np.ndarray, u_start: np.ndarray,
                        disturbance: np.ndarray | None = None) -> DiscreteBlocks:
@@ -358,6 +426,9 @@ class OCPData:
     step_model : tuple or None
         ``(x, AffineBlocks, Ad, Bd, cd)``: the last step's linearized and discretized
         model by blocks, the prediction model of a Coupled-Torque estimator.
+    reference_cache : tuple or None
+        ``(reference, {i: (x_r, u_r)})``: the points of the reference being tracked
+        on the grid ``t = i dt`` (:meth:`OCP.reference_window`).
     """
 
     index: BlockIndex
@@ -371,6 +442,7 @@ class OCPData:
     u_goal: np.ndarray | None = None
     factorization: tuple | None = None
     step_model: tuple | None = None
+    reference_cache: tuple | None = None
 
     @property
     def n_blocks(self) -> int:
@@ -379,6 +451,14 @@ class OCPData:
     @property
     def block_inputs(self) -> int:
         return self.lo.shape[1]
+
+
+def _one_block(path) -> tuple:
+    """``(x_path (1, H + 1, nx), u_path (1, H, nu))`` of a one-block problem, or
+    ``(None, None)`` for a fixed goal."""
+    if path is None:
+        return None, None
+    return np.asarray(path[0], dtype=float)[None], np.asarray(path[1], dtype=float)[None]
 
 
 class Disturbed(Model):

@@ -70,8 +70,10 @@ def shift_segments(Ub: np.ndarray, horizon: int) -> np.ndarray:
 class StepProblem:
     """What the two step problems share: sizes, the segment layout, layout changes.
 
-    Attributes every step problem has: ``x0, x_ref`` (start and goal per block),
-    ``u_ref`` (the goal's equilibrium input per block), ``Q, R, Q_f`` (each block's
+    Attributes every step problem has: ``x0, x_ref`` (start and goal per block; the
+    reference's last point when tracking), ``u_ref`` (the goal's equilibrium input per
+    block), ``x_path, u_path`` (the reference at each prediction step, or ``None`` for a
+    fixed goal), ``Q, R, Q_f`` (each block's
     weights), ``lo, hi`` (input bounds per block), ``horizon``, ``segments``, ``nx``,
     ``nu`` and ``u_start`` (the input being applied when the step starts, or None).
     """
@@ -79,6 +81,25 @@ class StepProblem:
     n_blocks: int
     horizon: int
     segments: int
+    x_path = None
+    u_path = None
+
+    @property
+    def tracking(self) -> bool:
+        """Whether the goal moves over the horizon (a reference per prediction step)."""
+        return self.x_path is not None
+
+    @property
+    def x_refs(self) -> np.ndarray:
+        """``(J, K, ns)``: the goal of each prediction step, ``K = H + 1`` along a
+        reference (:attr:`x_path`), ``K = 1`` for a fixed goal."""
+        return np.asarray(self.x_path if self.x_path is not None else np.asarray(self.x_ref)[..., None, :])
+
+    @property
+    def u_refs(self) -> np.ndarray:
+        """``(J, K, nb)``: the input reference of each step, ``K = H`` along a
+        reference (:attr:`u_path`), ``K = 1`` otherwise."""
+        return np.asarray(self.u_path if self.u_path is not None else np.asarray(self.u_ref)[..., None, :])
 
     @property
     def block_inputs(self) -> int:
@@ -128,6 +149,10 @@ class LinearProblem(StepProblem):
         one block, whose cost the cooperative iterations lower.
     iterations : int
         Cooperative iterations asked for (0: the thesis's frozen coupling).
+    x_path : (J, H + 1, ns) array or None
+        Tracking: the reference state of each prediction step (``x_ref`` is its last).
+    u_path : (J, H, nb) array or None
+        Tracking: the reference input of each step (``u_ref`` is its last).
     """
 
     model: DiscreteBlocks
@@ -146,6 +171,8 @@ class LinearProblem(StepProblem):
     u_start: np.ndarray | None = None
     coupled: LinearProblem | None = None
     iterations: int = 0
+    x_path: np.ndarray | None = None
+    u_path: np.ndarray | None = None
 
     @property
     def index(self) -> BlockIndex:
@@ -174,14 +201,14 @@ class LinearProblem(StepProblem):
         X[0] = x
         cost = np.zeros((J, P))
         AdT, BdT = Ad.transpose(0, 2, 1), Bd.transpose(0, 2, 1)
-        xr, ur = self.x_ref[:, None, :], self.u_ref[:, None, :]
+        xs, us = self.x_refs, self.u_refs
         for k, s in enumerate(self.seg):
             u = U[:, :, s, :]
-            e, v = x - xr, u - ur
+            e, v = x - xs[:, min(k, xs.shape[1] - 1), None], u - us[:, min(k, us.shape[1] - 1), None]
             cost += np.einsum("jpi,jpi->jp", e @ self.Q, e) + np.einsum("jpi,jpi->jp", v @ self.R, v)
             x = x @ AdT + u @ BdT + cd[:, None, :]
             X[k + 1] = x
-        e = x - xr
+        e = x - xs[:, -1, None]
         cost += np.einsum("jpi,jpi->jp", e @ self.Q_f, e)
         return cost, X
 
@@ -204,7 +231,7 @@ class NonlinearProblem(StepProblem):
     Candidates are rolled out through ``model.dynamics_batch`` with explicit Euler or
     RK4 over each ``dt``. Same cost and segment layout as :class:`LinearProblem`, with
     a single block (so ``x0`` and ``x_ref`` are ``(nx,)``, ``u_ref``, ``lo`` and ``hi``
-    are ``(1, nu)``).
+    are ``(1, nu)``; a reference is ``x_path (1, H + 1, nx)``, ``u_path (1, H, nu)``).
     """
 
     model: object
@@ -223,6 +250,8 @@ class NonlinearProblem(StepProblem):
     nx: int
     nu: int
     u_start: np.ndarray | None = None
+    x_path: np.ndarray | None = None
+    u_path: np.ndarray | None = None
 
     n_blocks = 1
 
@@ -244,14 +273,15 @@ class NonlinearProblem(StepProblem):
         X = np.empty((self.horizon + 1, 1, P, self.nx))
         X[0, 0] = x
         cost = np.zeros(P)
+        xs, us = self.x_refs[None] if self.x_path is None else self.x_refs, self.u_refs
         with np.errstate(all="ignore"):
             for k, s in enumerate(self.seg):
                 u = U[0, :, s, :]
-                e, v = x - self.x_ref, u - self.u_ref[0]
+                e, v = x - xs[0, min(k, xs.shape[1] - 1)], u - us[0, min(k, us.shape[1] - 1)]
                 cost += np.einsum("pi,pi->p", e @ self.Q, e) + np.einsum("pi,pi->p", v @ self.R, v)
                 x = self._step(x, u)
                 X[k + 1, 0] = x
-            e = x - self.x_ref
+            e = x - xs[0, -1]
             cost += np.einsum("pi,pi->p", e @ self.Q_f, e)
         cost = np.where(np.isfinite(cost), cost, np.inf)
         return cost[None], X

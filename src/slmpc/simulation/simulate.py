@@ -13,6 +13,7 @@ from ..errors import ArgumentTypeError
 from ..limits import Deadline, TimeUp, check_simulation, eta_text
 from ..models.base import Model
 from .plant import Plant
+from ..reference import Reference
 from .sensor import Sensor
 
 DIVERGENCE_LIMIT = 1e6
@@ -46,6 +47,10 @@ class SimulationResult:
         The state left the finite range (non-finite or above 1e6) and the run stopped.
     positions : (np,) int array
         Which states are joint positions.
+    x_ref : (steps + 1, nx) array or None
+        Tracking (``x_goal`` a :class:`~slmpc.reference.Reference`): the reference
+        state at each time; errors are then measured from it, and ``x_goal`` is its
+        last row.
     """
 
     t: np.ndarray
@@ -61,6 +66,7 @@ class SimulationResult:
     positions: np.ndarray
     dt: float
     info: dict = field(default_factory=dict)
+    x_ref: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -68,17 +74,30 @@ class SimulationResult:
 
     @property
     def final_state_error(self) -> float:
-        """``||x_final - x_goal||``."""
-        return float(np.linalg.norm(self.x[-1] - self.x_goal))
+        """``||x_final - x_goal||`` (from the reference's point at the end when tracking)."""
+        return float(np.linalg.norm(self.x[-1] - self._goal_rows()[-1]))
 
     @property
     def final_position_error(self) -> float:
         """Euclidean norm of the final joint-position error [rad]."""
-        return float(np.linalg.norm((self.x[-1] - self.x_goal)[self.positions]))
+        return float(np.linalg.norm((self.x[-1] - self._goal_rows()[-1])[self.positions]))
 
     def position_error(self) -> np.ndarray:
-        """``(steps + 1,)`` norm of the joint-position error over time."""
-        return np.linalg.norm((self.x - self.x_goal)[:, self.positions], axis=1)
+        """``(steps + 1,)`` norm of the joint-position error over time (from the
+        reference when tracking)."""
+        return np.linalg.norm((self.x - self._goal_rows())[:, self.positions], axis=1)
+
+    def tracking_error(self, after: float = 0.0) -> dict:
+        """``{"rms", "max"}`` [rad] of the per-joint position error from the reference
+        (or the goal) over ``t >= after``: the RMS over joints and times, and the
+        largest absolute error of any joint."""
+        e = (self.x - self._goal_rows())[:, self.positions][self.t >= after - 1e-12]
+        if e.size == 0:
+            return {"rms": 0.0, "max": 0.0, "after": float(after)}
+        return {"rms": float(np.sqrt(np.mean(e**2))), "max": float(np.abs(e).max()), "after": float(after)}
+
+    def _goal_rows(self) -> np.ndarray:
+        return self.x_ref[: len(self.x)] if self.x_ref is not None else self.x_goal[None]
 
     def overshoot(self) -> float:
         """Largest overshoot past the goal, relative to each joint's travel, in percent
@@ -127,6 +146,8 @@ class SimulationResult:
             "diverged": bool(self.diverged),
             "fallback_steps": int(sum(s in FALLBACK_STATUSES for s in self.status)),
             "tolerance": float(tolerance),
+            **({"tracking": self.tracking_error(self.info.get("tracking_after", 0.0))}
+               if self.x_ref is not None else {}),
         }
 
 
@@ -139,7 +160,7 @@ def _stats(ms: np.ndarray) -> dict:
 @checked_keywords
 def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 10, disturbance=None,
              Q=None, R=None, progress: bool = False, time_limit: float | None = None,
-             sensor=None) -> SimulationResult:
+             sensor=None, preview: bool = True, tracking_after: float = 0.0) -> SimulationResult:
     """Run ``controller`` on ``plant`` from ``x0`` towards ``x_goal`` for ``duration`` seconds.
 
     (About 85 lines, most of them this docstring; the run's rows live in ``_Log``.)
@@ -150,7 +171,10 @@ def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 
         The true system (may differ from the controller's model).
     controller
         Anything with ``dt`` and ``step(x, x_goal) -> u``.
-    x0, x_goal : (nx,) arrays
+    x0 : (nx,) array
+    x_goal : (nx,) array or Reference
+        The goal, or a :class:`~slmpc.reference.Reference` to track (the closed-loop
+        cost and errors are then measured from the reference at each time).
     duration : float
         Seconds; ``round(duration / dt)`` control steps.
     substeps : int
@@ -171,6 +195,15 @@ def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 
         angles or the state, noise, quantization, delay). Default: the exact state.
         A controller with an estimator is given the measurement; one without needs
         the state (``measured="state"``).
+    preview : bool
+        Tracking: give a controller that takes a reference
+        (``supports_reference``) the reference itself and the time, so it predicts
+        along it (default); ``False``, or a controller without that, gets the
+        reference's current point as a fixed goal each step (the goal repeated over
+        the horizon).
+    tracking_after : float
+        Tracking: the errors of the summary count from this time on [s] (once the
+        start transient has passed).
 
     Returns
     -------
@@ -187,13 +220,14 @@ def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 
     plant = _start_plant(plant, x0, substeps, disturbance)
     model = plant.model
     nx, nu = model.nx, model.nu
-    x_goal = as_array(x_goal, "x_goal", (nx,))
     dt = float(controller.dt)
     duration = positive_float(duration, "duration")
     steps = check_simulation(duration, dt, nx, nu)
     time_limit = None if time_limit is None else positive_float(time_limit, "time_limit")
     Qw, Rw, Qf = _cost_weights(controller, Q, R, nx, nu)
-    u_ref = model.equilibrium_input(x_goal)
+    reference, x_ref, u_ref = _goal_rows(x_goal, model, steps, dt)
+    x_goal = x_ref[-1]
+    previewed = reference is not None and bool(preview) and getattr(controller, "supports_reference", False)
 
     log = _Log(steps, nx, nu, plant.x)
     measure = _measurement(controller, sensor, model)
@@ -206,9 +240,12 @@ def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 
                     stopped = True
                     break
                 x = log.X[k]
-                u = np.asarray(controller.step(measure(x), x_goal), dtype=float)
+                if previewed:
+                    u = np.asarray(controller.step(measure(x), reference, t=k * dt), dtype=float)
+                else:
+                    u = np.asarray(controller.step(measure(x), x_ref[min(k, len(x_ref) - 1)]), dtype=float)
                 log.record(k, controller, u)
-                e, v = x - x_goal, u - u_ref
+                e, v = x - x_ref[min(k, len(x_ref) - 1)], u - u_ref[min(k, len(u_ref) - 1)]
                 with np.errstate(over="ignore", invalid="ignore"):  # a huge dt or state: an infinite cost
                     log.stage[k] = dt * (e @ Qw @ e + v @ Rw @ v)
                 log.X[k + 1] = plant.step(u, dt)
@@ -225,7 +262,28 @@ def simulate(plant, controller, x0, x_goal, duration: float, *, substeps: int = 
     info = {"status": "time_limit" if stopped else "completed", "steps_planned": steps}
     if stopped:
         info["message"] = f"stopped at the time limit of {time_limit:g} s after {n} of {steps} steps"
-    return log.result(n, dt, x_goal, Qf, position_indices(model), info)
+    if reference is not None:
+        info["tracking_after"] = positive_float(tracking_after, "tracking_after", allow_zero=True)
+        info["preview"] = previewed
+    result = log.result(n, dt, x_goal, Qf, position_indices(model), info)
+    if reference is not None:
+        result.x_ref = x_ref[: n + 1]
+        e = result.x[-1] - result.x_ref[-1]
+        result.cost = float(log.stage[:n].sum() + e @ Qf @ e) if np.all(np.isfinite(e)) else math.inf
+    return result
+
+
+def _goal_rows(x_goal, model: Model, steps: int, dt: float):
+    """``(reference or None, x_ref (K, nx), u_ref (K, nu))``: a fixed goal (``K = 1``),
+    or a reference sampled at each step's time (``K = steps + 1``)."""
+    if isinstance(x_goal, Reference):
+        t = dt * np.arange(steps + 1)
+        x_r, xdot_r = x_goal.states(model, t)
+        u_ff = x_goal.sample(t)[3]
+        u_r = u_ff if u_ff is not None else np.array([model.tracking_input(a, b) for a, b in zip(x_r, xdot_r)])
+        return x_goal, x_r, u_r
+    x_goal = as_array(x_goal, "x_goal", (model.nx,))
+    return None, x_goal[None], np.asarray(model.equilibrium_input(x_goal), dtype=float)[None]
 
 
 class _Log:

@@ -196,8 +196,8 @@ def _evaluate_general(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, W
         x = xbuf[j, k % 2]
         xn = xbuf[j, (k + 1) % 2]
         u = pop[b, j, seg[k]]
-        _deviation_cost(acc, WQ[j], x, xr[j], e, p0, p1)
-        _deviation_cost(acc, WR[j], u, ur[j], v, p0, p1)
+        _deviation_cost(acc, WQ[j], x, xr[j, k], e, p0, p1)
+        _deviation_cost(acc, WR[j], u, ur[j, k], v, p0, p1)
         for a in range(ns):
             xna, ca, w = xn[a], c[a], A[a, 0]
             xl = x[0]
@@ -215,7 +215,7 @@ def _evaluate_general(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, W
                     ui = u[i]
                     for p in range(p0, p1):
                         xna[p] += w * ui[p]
-    _deviation_cost(acc, WQf[j], xbuf[j, H % 2], xr[j], e, p0, p1)
+    _deviation_cost(acc, WQf[j], xbuf[j, H % 2], xr[j, H], e, p0, p1)
 
 
 @njit(cache=True)
@@ -231,7 +231,6 @@ def _evaluate_2x1(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, WQf, 
     b0, b1, c0, c1 = Bd[j, 0, 0], Bd[j, 1, 0], cd[j, 0], cd[j, 1]
     q00, q01, q11, r00 = WQ[j, 0, 0], WQ[j, 0, 1], WQ[j, 1, 1], WR[j, 0, 0]
     f00, f01, f11 = WQf[j, 0, 0], WQf[j, 0, 1], WQf[j, 1, 1]
-    r0, r1, ru = xr[j, 0], xr[j, 1], ur[j, 0]
     x0r, x1r = xbuf[j, 0, 0], xbuf[j, 0, 1]
     s0, s1 = x0[j, 0], x0[j, 1]
     for p in range(p0, p1):
@@ -240,6 +239,7 @@ def _evaluate_2x1(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, WQf, 
         x1r[p] = s1
     for k in range(H):
         u = pop[b, j, seg[k], 0]
+        r0, r1, ru = xr[j, k, 0], xr[j, k, 1], ur[j, k, 0]
         for p in range(p0, p1):
             y0 = x0r[p]
             y1 = x1r[p]
@@ -250,6 +250,7 @@ def _evaluate_2x1(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, WQf, 
             acc[p] += q00 * e0 * e0 + q01 * e0 * e1 + q11 * e1 * e1 + r00 * vv * vv
             x0r[p] = c0 + a00 * y0 + a01 * y1 + b0 * up
             x1r[p] = c1 + a10 * y0 + a11 * y1 + b1 * up
+    r0, r1 = xr[j, H, 0], xr[j, H, 1]
     for p in range(p0, p1):
         e0 = x0r[p] - r0
         e1 = x1r[p] - r1
@@ -262,7 +263,8 @@ def _evaluate_block(j, b, p0, p1, pop, cost, Ad, Bd, cd, x0, xr, ur, WQ, WR, WQf
 
     Same recursion and cost as :meth:`LinearProblem.rollout`: for ``k < H``,
     ``cost += e'Qe + v'Rv`` and ``x <- Ad x + Bd u + cd`` with ``u`` the input of
-    segment ``seg[k]``; then ``cost += e_H' Q_f e_H``.
+    segment ``seg[k]``; then ``cost += e_H' Q_f e_H``. The references are per step:
+    ``xr (J, H + 1, ns)``, ``ur (J, H, nb)`` (a fixed goal repeated).
     """
     # unsigned candidate indices: numba then emits no negative-index wraparound test,
     # and LLVM vectorizes the loops over candidates

@@ -36,7 +36,10 @@ SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 # per block
 @njit(cache=True)
 def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, Rur):
-    """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant."""
+    """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
+
+    ``x_ref`` is ``(1, ns)`` (a fixed goal) or ``(H + 1, ns)`` (a reference per
+    prediction step); ``u_ref`` is ``(1, nb)`` or ``(H, nb)``."""
     ns, nb = B.shape
     H = seg.shape[0]
     n = Pj.shape[0]
@@ -45,17 +48,13 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
         xf[a] = x0[a]
     const = 0.0
     urRur = 0.0
-    for a in range(nb):
-        acc = 0.0
-        for b in range(nb):
-            acc += R[a, b] * u_ref[b]
-        Rur[a] = acc
-        urRur += u_ref[a] * acc
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
     ncol = 0  # columns of G that can be non-zero (segments already entered)
     for k in range(H + 1):
         W = Q_f if k == H else Q
+        kx = k if moving_x else 0
         for a in range(ns):
-            f[a] = xf[a] - x_ref[a]
+            f[a] = xf[a] - x_ref[kx, a]
         # W f and the first ncol columns of W G
         for a in range(ns):
             acc = 0.0
@@ -85,6 +84,15 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             break
         off = seg[k] * nb
         # input cost of step k, on segment seg[k]
+        if k == 0 or moving_u:
+            ku = k if moving_u else 0
+            urRur = 0.0
+            for a in range(nb):
+                acc = 0.0
+                for b in range(nb):
+                    acc += R[a, b] * u_ref[ku, b]
+                Rur[a] = acc
+                urRur += u_ref[ku, a] * acc
         for a in range(nb):
             qj[off + a] -= 2.0 * Rur[a]
             for b in range(a, nb):  # upper triangle; mirrored below
@@ -301,24 +309,28 @@ def _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d,
 
 @njit(cache=True)
 def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
-    """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost."""
+    """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost (references as in
+    :func:`_condense_one`)."""
     ns, nb = B.shape
     H = seg.shape[0]
     for a in range(ns):
         X[0, a] = x0[a]
     cost = 0.0
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
     for k in range(H + 1):
         W = Q_f if k == H else Q
+        kx = k if moving_x else 0
         for a in range(ns):
-            e[a] = X[k, a] - x_ref[a]
+            e[a] = X[k, a] - x_ref[kx, a]
         for a in range(ns):
             for b in range(ns):
                 cost += e[a] * W[a, b] * e[b]
         if k == H:
             break
         s = seg[k]
+        ku = k if moving_u else 0
         for a in range(nb):
-            v[a] = U[s, a] - u_ref[a]
+            v[a] = U[s, a] - u_ref[ku, a]
         for a in range(nb):
             for b in range(nb):
                 cost += v[a] * R[a, b] * v[b]
@@ -340,8 +352,10 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
 
     Parameters
     ----------
-    Ad : (J, ns, ns) array; Bd : (J, ns, nb) array; cd, x0, x_ref : (J, ns) arrays
-    u_ref : (J, nb) array
+    Ad : (J, ns, ns) array; Bd : (J, ns, nb) array; cd, x0 : (J, ns) arrays
+    x_ref : (J, 1, ns) or (J, H + 1, ns) array
+        The goal, or the reference at each prediction step.
+    u_ref : (J, 1, nb) or (J, H, nb) array
     Q, Q_f : (J, ns, ns) arrays; R : (J, nb, nb) array
     seg : (H,) int array
         Segment of each prediction step (non-decreasing).

@@ -141,8 +141,8 @@ class GAWorkspace:
         self.Bd = np.zeros((J, ns, nb))
         self.cd = np.zeros((J, ns))
         self.x0 = np.zeros((J, ns))
-        self.xr = np.zeros((J, ns))
-        self.ur = np.zeros((J, nb))
+        self.xr = np.zeros((J, H + 1, ns))  # the reference of each prediction step
+        self.ur = np.zeros((J, H, nb))
         self.WQ = np.zeros((J, ns, ns))
         self.WR = np.zeros((J, nb, nb))
         self.WQf = np.zeros((J, ns, ns))
@@ -189,7 +189,7 @@ class GAWorkspace:
         """Copy the step's model, weights and bounds in (no reallocation)."""
         m = problem.model
         for dst, src in ((self.Ad, m.Ad), (self.Bd, m.Bd), (self.cd, m.cd), (self.x0, problem.x0),
-                         (self.xr, problem.x_ref), (self.ur, problem.u_ref), (self.WQ, upper_weight(problem.Q)),
+                         (self.xr, problem.x_refs), (self.ur, problem.u_refs), (self.WQ, upper_weight(problem.Q)),
                          (self.WR, upper_weight(problem.R)), (self.WQf, upper_weight(problem.Q_f)),
                          (self.lo, problem.lo), (self.hi, problem.hi), (self.sigma, sigma), (self.seg, problem.seg)):
             np.copyto(dst, src)

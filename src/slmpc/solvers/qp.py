@@ -166,7 +166,7 @@ def condense(problem: LinearProblem, keep_states: bool = True) -> CondensedQP:
     cum_c = np.zeros((H + 1, J, ns))
     cum_c[1:] = np.cumsum(np.einsum("kjab,jb->kja", powers[:H], cd), axis=0)
     x_free = (np.einsum("kjab,jb->kja", powers, problem.x0) + cum_c).transpose(1, 0, 2)  # (J, H+1, ns)
-    f = x_free - problem.x_ref[:, None, :]
+    f = x_free - problem.x_refs  # (J, H+1, ns); a fixed goal broadcasts
     # weights per step: Q for k < H, Q_f at k = H
     WG = np.concatenate([problem.Q[:, None] @ G[:, 1:H], problem.Q_f[:, None] @ G[:, H:]], axis=1)  # (J, H, ns, n)
     Wf = np.concatenate([np.einsum("jab,jkb->jka", problem.Q, f[:, :H]),
@@ -174,12 +174,19 @@ def condense(problem: LinearProblem, keep_states: bool = True) -> CondensedQP:
     G1 = G[:, 1:].reshape(J, H * ns, n)
     P = 2.0 * (G1.transpose(0, 2, 1) @ WG.reshape(J, H * ns, n))
     q = 2.0 * np.einsum("jrn,jr->jn", G1, Wf[:, 1:].reshape(J, H * ns))
-    Rur = np.einsum("jab,jb->ja", problem.R, problem.u_ref)
+    u_refs = problem.u_refs  # (J, 1 or H, nb)
+    Rur = np.einsum("jab,jkb->jka", problem.R, u_refs)
     Pv = P.reshape(J, S, nb, S, nb)
     diag = np.arange(S)
     Pv[:, diag, :, diag, :] += 2.0 * counts[:, None, None, None] * problem.R[None]
-    q.reshape(J, S, nb)[...] -= 2.0 * counts[None, :, None] * Rur[:, None, :]
-    const = np.einsum("jka,jka->j", f, Wf) + H * np.einsum("ja,ja->j", problem.u_ref, Rur)
+    if u_refs.shape[1] == 1:
+        q.reshape(J, S, nb)[...] -= 2.0 * counts[None, :, None] * Rur
+        input_const = H * np.einsum("jka,jka->j", u_refs, Rur)
+    else:  # each segment's sum of its steps' R u_ref_k
+        seg = segment_of_step(H, S)
+        np.add.at(q.reshape(J, S, nb), (slice(None), seg), -2.0 * Rur)
+        input_const = np.einsum("jka,jka->j", u_refs, Rur)
+    const = np.einsum("jka,jka->j", f, Wf) + input_const
     P = 0.5 * (P + P.transpose(0, 2, 1))
     lo = np.tile(problem.lo, (1, S))
     hi = np.tile(problem.hi, (1, S))
@@ -502,7 +509,7 @@ class QPSolver(Solver):
         m = full.model
         seg = segment_layout(full.horizon, S)[0]
         if self._use_jit():
-            P, q, const = _kernels().condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_ref, full.u_ref, full.Q,
+            P, q, const = _kernels().condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q,
                                                      full.R, full.Q_f, seg, S)
         else:
             cq = condense(full)
@@ -582,8 +589,8 @@ class QPSolver(Solver):
         model = problem.model
         cq = None
         if use_jit:
-            P, q, _ = _kernels().condense_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref,
-                                                 problem.u_ref, problem.Q, problem.R, problem.Q_f, seg, S)
+            P, q, _ = _kernels().condense_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs,
+                                                 problem.u_refs, problem.Q, problem.R, problem.Q_f, seg, S)
         else:
             cq = condense(problem)
             P, q = cq.P, cq.q
@@ -596,8 +603,8 @@ class QPSolver(Solver):
         z = np.clip(z, lo, hi)
         Ub = z.reshape(J, S, nb)
         if use_jit:
-            costs, X = _kernels().rollout_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref,
-                                                 problem.u_ref, problem.Q, problem.R, problem.Q_f, seg, Ub)
+            costs, X = _kernels().rollout_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs,
+                                                 problem.u_refs, problem.Q, problem.R, problem.Q_f, seg, Ub)
         else:
             costs, X = cq.objective(z), cq.states(z)
         info["block_costs"] = costs
@@ -632,7 +639,7 @@ class QPSolver(Solver):
         model, index = problem.model, problem.index
         S = problem.segments
         Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded = _kernels().solve_blocks(
-            model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref, problem.u_ref, problem.Q, problem.R,
+            model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R,
             problem.Q_f, problem.lo, problem.hi, index.states, index.inputs, segment_layout(problem.horizon, S)[0],
             S, problem.nx, problem.nu, z0, *self.tolerances("batched"), self.max_iter)
         n = S * problem.block_inputs
