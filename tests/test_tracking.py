@@ -262,3 +262,99 @@ def test_offset_free_tracking_ends_without_offset():
     plant = slmpc.simulation.Plant(model, model.goal_state([-0.2, 0.3]), disturbance=lambda t, x: np.array([0.4, -0.3]))
     run = slmpc.simulate(plant, mpc, model.goal_state([-0.2, 0.3]), ref, 8.0)
     assert run.final_position_error < 1e-3
+
+
+# -- configs ---------------------------------------------------------------------------------
+from slmpc import config as cfgmod  # noqa: E402
+from slmpc.errors import ConfigError  # noqa: E402
+
+_BASE = {"robot": {"model": "two_link"}, "inner_pd": {"kp": 5.0, "kd": 1.0},
+         "controller": {"type": "mpc", "linearization": "fixed_state", "solver": "qp", "dt": 0.02,
+                        "horizon": 10, "segments": 5},
+         "task": {"x0": [0.3, 0.8], "duration": 0.1}}
+
+
+def _cfg(**tables):
+    cfg = {k: dict(v) for k, v in _BASE.items()}
+    for name, table in tables.items():
+        if table is None:
+            cfg.pop(name, None)
+        else:
+            cfg[name] = {**cfg.get(name, {}), **table}
+    return cfg
+
+
+def test_reference_tables_build_references():
+    spec = cfgmod.build(_cfg(reference={"type": "sine", "center": [0.3, 0.8], "amplitude": 0.2, "frequency": 0.5,
+                                        "after": 1.5}))
+    assert isinstance(spec.goal, Reference) and spec.tracking_after == 1.5
+    np.testing.assert_allclose(spec.goal.positions([0.5])[0], [0.3 + 0.2 * np.sin(np.pi / 2), 0.8 + 0.2])
+    spec = cfgmod.build(_cfg(reference={"times": [0, 1], "positions": [[0.3, 0.8], [0.5, 0.6]],
+                                        "interpolation": "linear"}))
+    np.testing.assert_allclose(spec.goal.positions([0.5])[0], [0.4, 0.7])
+
+
+def test_a_reference_file_is_read_relative_to_its_config(tmp_path):
+    np.savez(tmp_path / "ref.npz", t=np.array([0.0, 1.0]), q=np.array([[0.3, 0.8], [0.4, 0.9]]))
+    (tmp_path / "run.toml").write_text(
+        '[robot]\nmodel = "two_link"\n[controller]\ntype = "mpc"\nlinearization = "fixed_state"\nsolver = "qp"\n'
+        '[task]\nx0 = [0.3, 0.8]\nduration = 0.1\n[reference]\ntype = "file"\nfile = "ref.npz"\n'
+        'interpolation = "linear"\n')
+    spec = cfgmod.load(tmp_path / "run.toml")
+    np.testing.assert_allclose(spec.goal.positions([0.5])[0], [0.35, 0.85])
+
+
+@pytest.mark.parametrize("tables, match", [
+    ({"reference": {"type": "sine", "center": [0, 0], "amplitude": 0.1, "frequency": 1.0, "radius": 2}},
+     "unknown key 'radius' in \\[reference\\]"),
+    ({"reference": {"type": "spline"}}, "type must be one of"),
+    ({"reference": {"type": "sine", "center": [0, 0, 0], "amplitude": 0.1, "frequency": 1.0}}, None),
+    ({"task": {"goal": [0.1, 0.2]}, "reference": {"type": "sine", "center": [0, 0], "amplitude": 0.1,
+                                                  "frequency": 1.0}}, "exactly one of"),
+    ({"task": {"frame": "tool"}}, "exactly one of"),
+    ({"reference": {"type": "waypoints", "times": [0, 1]}}, "needs 'positions'"),
+])
+def test_bad_reference_tables_are_config_errors(tables, match):
+    cfg = _cfg(**tables)
+    if match is None:  # a reference of the wrong size is refused when the run starts
+        spec = cfgmod.build(cfg)
+        with pytest.raises(ShapeError, match="3 joint"):
+            slmpc.simulate(spec.make_plant(), spec.controller, spec.x0, spec.goal, spec.duration)
+        return
+    with pytest.raises(ConfigError, match=match):
+        cfgmod.build(cfg)
+
+
+def test_ee_goal_is_turned_into_the_joint_goal_by_ik():
+    pytest.importorskip("pinocchio")
+    from slmpc.kinematics import forward
+
+    q0 = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+    cfg = {"robot": {"model": "panda"}, "inner_pd": {"kp": 20.0, "kd": 6.0},
+           "controller": {"type": "mpc", "linearization": "taylor", "solver": "qp", "dt": 0.02, "horizon": 10,
+                          "segments": 5},
+           "task": {"x0": q0, "ee_goal": [0.4, 0.2, 0.5], "frame": "panda_hand_tcp", "duration": 0.1}}
+    spec = cfgmod.build(cfg)
+    p, _ = forward(spec.model, spec.goal[:7], "panda_hand_tcp")
+    assert np.linalg.norm(p - [0.4, 0.2, 0.5]) < 1e-3
+    cfg["task"]["ee_goal"] = [3.0, 0.0, 0.5]
+    with pytest.raises(ConfigError, match=r"ee_goal: .*closest the frame came is"):
+        cfgmod.build(cfg)
+    del cfg["task"]["frame"]
+    with pytest.raises(ConfigError, match="needs frame"):
+        cfgmod.build(cfg)
+
+
+def test_panda_draws_a_10_cm_circle_in_mujoco_within_5_mm():
+    """The example of issue 13: the hand's distance from the circle itself (not from the
+    joint reference), measured on the MuJoCo plant."""
+    pytest.importorskip("mujoco")
+    pytest.importorskip("pinocchio")
+    import runpy
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parent.parent / "examples"
+    script = runpy.run_path(str(examples / "panda_circle.py"))
+    summary = script["run"](examples / "panda_circle.toml", duration=4.0)
+    assert summary["hand_error_m"]["rms"] < 5e-3
+    assert summary["fallback_steps"] == 0

@@ -15,12 +15,13 @@ from .discretization import discretize
 from .errors import (ArgumentTypeError, ConfigError, NonFiniteModelError, NonFiniteStateError, ParameterError,
                      ShapeError, SlmpcError, SolverError, UnknownKeywordError, UnknownOptionError)
 from .linearization import linearize
+from .reference import Reference
 from .simulation import Plant, SimulationResult, simulate
 from .solvers import SolveResult
 
 __version__ = "0.1.0"
 
 __all__ = ["MPC", "PD", "ArgumentTypeError", "ConfigError", "NonFiniteStateError", "ParameterError", "Plant",
-           "Setpoint", "ShapeError", "SimulationResult", "SlmpcError", "SolveResult", "SolverError", "StepRecord",
+           "Reference", "Setpoint", "ShapeError", "SimulationResult", "SlmpcError", "SolveResult", "SolverError", "StepRecord",
            "UnknownOptionError", "UnknownKeywordError", "NonFiniteModelError", "discretize", "linearize", "robots",
            "simulate"]

@@ -246,7 +246,8 @@ def run(config: Path = typer.Argument(..., help="TOML run configuration"),
     try:
         result = simulate(plant, spec.controller, spec.x0, spec.goal, spec.duration, substeps=spec.substeps,
                           progress=progress and not as_json, sensor=spec.sensor,
-                          time_limit=time_limit if time_limit is not None else spec.time_limit)
+                          time_limit=time_limit if time_limit is not None else spec.time_limit,
+                          tracking_after=spec.tracking_after)
     except SizeLimitError as exc:  # duration / dt
         _fail(f"[task] {exc}")
     except SlmpcError as exc:
@@ -261,7 +262,8 @@ def run(config: Path = typer.Argument(..., help="TOML run configuration"),
         import numpy as np
 
         np.savez(out / "trajectory.npz", t=result.t, x=result.x, u=result.u, solve_time=result.solve_time,
-                 linearize_time=result.linearize_time, x_goal=result.x_goal)
+                 linearize_time=result.linearize_time, x_goal=result.x_goal,
+                 **({"x_ref": result.x_ref} if result.x_ref is not None else {}))
         plot_runs({config.stem: result}, out)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         if animate:
@@ -280,6 +282,10 @@ def run(config: Path = typer.Argument(..., help="TOML run configuration"),
         st = summary["solve_time_ms"]
         console.print(f"solve time per step: median {st['median']:.3g} ms, p99 {st['p99']:.3g} ms, "
                       f"max {st['max']:.3g} ms")
+        if "tracking" in summary:
+            tr = summary["tracking"]
+            console.print(f"tracking error from t = {tr['after']:g} s: RMS {tr['rms']:.3g} rad, "
+                          f"max {tr['max']:.3g} rad")
     if "message" in result.info:
         err_console.print(f"[yellow]{result.info['message']}[/]", highlight=False)
     raise typer.Exit(0 if summary["success"] else EXIT_MISSED)

@@ -56,14 +56,20 @@ from .models.base import Model
 from .models.rigid import RigidArm
 from .solvers import SOLVERS, solver_options
 
-TABLES = {"robot", "plant", "inner_pd", "controller", "task", "sensor", "estimator", "disturbance"}
+TABLES = {"robot", "plant", "inner_pd", "controller", "task", "sensor", "estimator", "disturbance", "reference"}
 #: tables read by other commands (slmpc tune, slmpc sweep); a run ignores them
 OTHER_TABLES = {"tune", "sweep"}
 #: [controller] keys of an MPC: the problem's fields and the controller's own options,
 #: read from their declarations so that a config can never drift from the API
 MPC_KEYS = {"type", *(set(OCP.fields()) - {"model"}), *CONTROLLER_OPTIONS}
 PD_KEYS = {"type", "kp", "kd", "dt", "gravity_compensation"}
-TASK_KEYS = {"x0", "goal", "duration", "tolerance", "time_limit"}
+TASK_KEYS = {"x0", "goal", "duration", "tolerance", "time_limit", "ee_goal", "frame"}
+#: [reference] keys of each type (besides "type" and "after")
+REFERENCE_TYPES = {"waypoints": {"times", "positions", "velocities", "interpolation"},
+                   "sine": {"center", "amplitude", "frequency", "phase", "duration"},
+                   "file": {"file", "interpolation"},
+                   "circle": {"frame", "radius", "frequency", "plane", "keep_orientation", "duration", "rate"}}
+REFERENCE_KEYS = {"type", "after", *(k for keys in REFERENCE_TYPES.values() for k in keys)}
 INNER_PD_KEYS = {"kp", "kd", "gravity_compensation", "q_min", "q_max"}
 PLANT_KEYS = {"engine", "substeps", "disturbance"}
 #: [sensor]: what the controller is given (slmpc.simulation.Sensor)
@@ -93,6 +99,7 @@ class RunSpec:
     time_limit: float | None = None
     sensor: object | None = None
     disturbance: object | None = None
+    tracking_after: float = 0.0
 
     def make_plant(self):
         """The plant object for :func:`slmpc.simulate`."""
@@ -225,11 +232,23 @@ def build(cfg: dict) -> RunSpec:
             raise ConfigError(f"[inner_pd] {exc}") from None
 
     _check_keys(task, TASK_KEYS, "task")
-    for key in ("x0", "goal", "duration"):
+    for key in ("x0", "duration"):
         if key not in task:
             raise ConfigError(f"[task] needs {key!r}")
     x0 = _vector(task["x0"], "[task] x0", model)
-    goal = _vector(task["goal"], "[task] goal", model)
+    reference_tab = _table(cfg, "reference")
+    goals = [k for k in ("goal", "ee_goal") if k in task] + (["[reference]"] if reference_tab else [])
+    if len(goals) != 1:
+        raise ConfigError("give exactly one of [task] goal (joint angles), [task] ee_goal (an end-effector position, "
+                          f"with frame) or a [reference] table to track; got {goals or 'none'}")
+    if "frame" in task and "ee_goal" not in task:
+        raise ConfigError("[task] frame names the frame of ee_goal; without an ee_goal it has no use")
+    if "goal" in task:
+        goal = _vector(task["goal"], "[task] goal", model)
+    elif "ee_goal" in task:
+        goal = _ee_goal(task, model, x0)
+    else:
+        goal = _reference(reference_tab, model, x0)
     duration = _positive(task["duration"], "[task] duration")
     tolerance = _positive(task.get("tolerance", 0.05), "[task] tolerance")
     time_limit = _positive(task["time_limit"], "[task] time_limit") if "time_limit" in task else None
@@ -242,8 +261,63 @@ def build(cfg: dict) -> RunSpec:
     if sensor is not None and getattr(controller, "estimator", None) is None and sensor.measured != "state":
         raise ConfigError("[sensor] measured = 'position' needs an [estimator] (type = 'kalman'): the controller "
                           "without one needs the full state")
+    after = _positive(reference_tab["after"], "[reference] after") if "after" in reference_tab else 0.0
     return RunSpec(model, plant_model, controller, x0, goal, duration, tolerance, engine, substeps, cfg,
-                   time_limit=time_limit, sensor=sensor, disturbance=disturbance)
+                   time_limit=time_limit, sensor=sensor, disturbance=disturbance, tracking_after=after)
+
+
+def _ee_goal(task: dict, model: Model, x0: np.ndarray) -> np.ndarray:
+    """``[task] ee_goal`` (with ``frame``) as the joint goal state by inverse kinematics,
+    starting from (and staying near) the angles of ``x0``."""
+    if "frame" not in task:
+        raise ConfigError("[task] ee_goal needs frame = \"...\" (the frame to place, e.g. \"panda_hand_tcp\")")
+    from .errors import UnreachableGoalError
+    from .kinematics import joint_goal
+
+    try:
+        q = joint_goal(model, task["ee_goal"], task["frame"], q_near=x0[model.position_indices])
+    except UnreachableGoalError as exc:
+        raise ConfigError(f"[task] ee_goal: {exc}") from None
+    except SlmpcError as exc:
+        raise ConfigError(f"[task] {exc}") from None
+    return np.asarray(model.goal_state(q), dtype=float)
+
+
+def _reference(table: dict, model: Model, x0: np.ndarray):
+    """The ``[reference]`` table as a :class:`~slmpc.reference.Reference` (``type``
+    ``"waypoints"``, ``"sine"``, ``"file"`` or ``"circle"``: a task-space circle of a
+    URDF arm's frame, starting at ``x0``)."""
+    from .reference import Reference
+
+    table = dict(table)
+    kind = table.pop("type", "waypoints")
+    if kind not in REFERENCE_TYPES:
+        raise ConfigError(f"[reference] type must be one of {', '.join(REFERENCE_TYPES)}, got {kind!r}"
+                          f"{closest(str(kind), tuple(REFERENCE_TYPES))}")
+    table.pop("after", None)  # read by the summary
+    _check_keys(table, REFERENCE_TYPES[kind], "reference")
+    try:
+        if kind == "waypoints":
+            for key in ("times", "positions"):
+                if key not in table:
+                    raise ConfigError(f"[reference] type = 'waypoints' needs {key!r}")
+            return Reference(**table)
+        if kind == "sine":
+            return Reference.sine(**table)
+        if kind == "file":
+            if "file" not in table:
+                raise ConfigError("[reference] type = 'file' needs file = \"path.csv\" (or .npz)")
+            return Reference.load(table["file"], table.get("interpolation", "cubic"))
+        from .kinematics import circle_reference
+
+        for key in ("frame", "radius", "frequency", "duration"):
+            if key not in table:
+                raise ConfigError(f"[reference] type = 'circle' needs {key!r}")
+        return circle_reference(model, q_start=x0[model.position_indices], **table)[0]
+    except SlmpcError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"[reference] {exc}") from None
 
 
 def _positive(value, key: str) -> float:
@@ -309,8 +383,12 @@ def _build_controller(ctrl: dict, model: Model):
 
 
 def load(path) -> RunSpec:
-    """Read, validate and build a config file."""
-    return build(load_toml(path))
+    """Read, validate and build a config file (a ``[reference] file`` is relative to it)."""
+    cfg = load_toml(path)
+    ref = cfg.get("reference")
+    if isinstance(ref, dict) and isinstance(ref.get("file"), str) and not Path(ref["file"]).is_absolute():
+        ref["file"] = str(Path(path).resolve().parent / ref["file"])
+    return build(cfg)
 
 
 # ----------------------------------------------------------------------------------------

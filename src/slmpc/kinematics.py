@@ -542,3 +542,112 @@ def joint_goal(model, ee_goal, frame: str, q_near=None, orientation=None, seed: 
 
 
 __all__ = ["IKResult", "InverseKinematics", "forward", "frame_index", "frame_jacobian", "joint_goal", "urdf_arm"]
+
+
+#: largest joint step [rad] between consecutive samples of a task-space path before
+#: the IK is taken to have jumped to another branch
+_MAX_PATH_STEP = 0.2
+PLANES = {"xy": (0, 1), "yz": (1, 2), "xz": (0, 2)}
+
+
+def task_reference(model, frame: str, times, positions, q_start, orientation=None, **options):
+    """A joint :class:`~slmpc.reference.Reference` that moves ``frame`` along a task-space path.
+
+    Each sample is solved by :class:`InverseKinematics` from the previous solution
+    (``stop_at_first``, so the joint path stays on one branch and continuous); the
+    joint path is then a cubic Hermite spline whose velocities are the frame
+    Jacobian's least-squares solution of the path's velocity (central differences).
+
+    Parameters
+    ----------
+    model : UrdfArm or InnerPD of one
+    frame : str
+    times : (T,) array
+        Increasing sample times [s].
+    positions : (T, 3) array
+        The frame's path in the world frame [m].
+    q_start : (n,) array
+        The configuration the path starts near (the arm's start).
+    orientation : (3, 3) array, optional
+        A fixed orientation to keep along the path; default position only.
+    **options
+        Keywords of :class:`InverseKinematics`.
+
+    Returns
+    -------
+    Reference
+
+    Raises
+    ------
+    UnreachableGoalError
+        A sample out of reach (the message names its time).
+    ParameterError
+        The IK jumped by more than 0.2 rad between two samples (a singularity or a
+        joint limit on the way: sample the path more finely or move it).
+    """
+    from .reference import Reference
+
+    t = as_array(times, "times", None).ravel()
+    P = as_array(positions, "positions", (t.size, 3))
+    solver = InverseKinematics(model, frame, **options)
+    q = as_array(q_start, "q_start", (solver.arm.n,))
+    qs = np.empty((t.size, q.size))
+    for k, p in enumerate(P):
+        try:
+            q_new = solver.solve(p, orientation=orientation, q_near=q, stop_at_first=True, seed=k).q
+        except UnreachableGoalError as exc:
+            exc.args = (f"task path at t = {t[k]:g} s: {exc.args[0]}",)
+            raise
+        if k and np.abs(q_new - q).max() > _MAX_PATH_STEP:
+            raise ParameterError(f"task path at t = {t[k]:g} s: the joint solution jumped by "
+                                 f"{np.abs(q_new - q).max():.3g} rad from the last sample (a singularity or a joint "
+                                 "limit on the way); sample the path more finely or move it")
+        qs[k] = q = q_new
+    v = np.gradient(P, t, axis=0)
+    w = np.zeros_like(v)  # a fixed orientation: no angular velocity
+    qd = np.empty_like(qs)
+    for k in range(t.size):
+        J = frame_jacobian(model, qs[k], frame)
+        J, target = (J, np.concatenate([v[k], w[k]])) if orientation is not None else (J[:3], v[k])
+        qd[k] = np.linalg.lstsq(J, target, rcond=None)[0]
+    return Reference(t, qs, qd)
+
+
+def circle_reference(model, frame: str, q_start, radius: float, frequency: float, duration: float,
+                     plane: str = "yz", keep_orientation: bool = True, rate: float = 200.0, **options):
+    """A joint reference that moves ``frame`` around a circle (a task-space tracking task).
+
+    The circle lies in ``plane`` (``"xy"``, ``"yz"`` or ``"xz"`` of the world frame),
+    passes through the frame's position at ``q_start`` (where it starts, at ``t = 0``)
+    and has its centre ``radius`` back along the plane's first axis; the frame goes
+    round it ``frequency`` times a second for ``duration`` seconds, keeping its
+    orientation at ``q_start`` (``keep_orientation``). Sampled at ``rate`` Hz
+    (:func:`task_reference`).
+
+    Returns
+    -------
+    reference : Reference
+    path : callable
+        ``t -> (3,)``: the circle itself (the task-space reference, for errors and plots).
+    """
+    if plane not in PLANES:
+        raise UnknownOptionError(f"unknown plane {plane!r}; expected one of {', '.join(PLANES)}")
+    radius = positive_float(radius, "radius")
+    frequency = positive_float(frequency, "frequency")
+    duration = positive_float(duration, "duration")
+    rate = positive_float(rate, "rate")
+    q_start = as_array(q_start, "q_start", (urdf_arm(model).n,))
+    p0, R0 = forward(model, q_start, frame)
+    a, b = PLANES[plane]
+    ea, eb = np.eye(3)[a], np.eye(3)[b]
+    centre = p0 - radius * ea
+
+    def path(t):
+        t = np.asarray(t, dtype=float)[..., None]
+        phase = 2 * np.pi * frequency * t
+        return centre + radius * (np.cos(phase) * ea + np.sin(phase) * eb)
+
+    times = np.linspace(0.0, duration, max(int(np.ceil(duration * rate)) + 1, 2))
+    reference = task_reference(model, frame, times, path(times), q_start,
+                               orientation=R0 if keep_orientation else None, **options)
+    return reference, path

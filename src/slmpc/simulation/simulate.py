@@ -141,8 +141,9 @@ class SimulationResult:
             "duration": float(self.t[-1]),
             "solve_time_ms": _stats(st),
             "step_time_ms": _stats(tot),
-            "overshoot_percent": self.overshoot(),
-            "settling_time": self.settling_time(),
+            # a reach's measures; a reference has no single move to overshoot or settle
+            "overshoot_percent": self.overshoot() if self.x_ref is None else None,
+            "settling_time": self.settling_time() if self.x_ref is None else None,
             "diverged": bool(self.diverged),
             "fallback_steps": int(sum(s in FALLBACK_STATUSES for s in self.status)),
             "tolerance": float(tolerance),
