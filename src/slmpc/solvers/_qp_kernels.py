@@ -39,85 +39,189 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
     ``x_ref`` is ``(1, ns)`` (a fixed goal) or ``(H + 1, ns)`` (a reference per
-    prediction step); ``u_ref`` is ``(1, nb)`` or ``(H, nb)``."""
+    prediction step); ``u_ref`` is ``(1, nb)`` or ``(H, nb)``. ``Q``, ``R`` and
+    ``Q_f`` are symmetric.
+
+    The input is constant on each segment, so the recursion runs over segments, not
+    steps: inside a segment of ``L`` steps that starts at ``x_b`` with input ``u``,
+    ``x_{b+i} = Phi_i [x_b; u] + d_i`` with ``Phi_i = [A^i, sum_{j<i} A^j B]`` and
+    ``d_i = sum_{j<i} A^j c``, so the segment's state cost is the quadratic
+    ``y' M_L y + 2 y' m + const`` of ``y = [x_b; u]`` with ``M_L = sum_{i<L} Phi_i' Q Phi_i``,
+    made once per step for every segment length. The horizon's sensitivities
+    ``G_b = dx_b / dz`` are then propagated once per segment by ``A^L``; this does
+    ``H / S`` times less work than a step-by-step recursion (the independent
+    matrix-power form is :func:`slmpc.solvers.qp.condense`).
+    """
     ns, nb = B.shape
     H = seg.shape[0]
     n = Pj.shape[0]
-    G[:, :] = 0.0
+    S = n // nb
+    m = ns + nb
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    # segment starts and lengths
+    first = np.zeros(S + 1, dtype=np.int64)
+    for k in range(H):
+        first[seg[k] + 1] = k + 1
+    for s in range(1, S + 1):
+        first[s] = max(first[s], first[s - 1])
+    Lmax = 0
+    for s in range(S):
+        Lmax = max(Lmax, first[s + 1] - first[s])
+    # Phi_i, d_i for i = 0 .. Lmax, Q Phi_i, and the cumulative M_L
+    Phi = np.zeros((Lmax + 1, ns, m))
+    d = np.zeros((Lmax + 1, ns))
+    QPhi = np.zeros((Lmax, ns, m))
+    Mcum = np.zeros((Lmax + 1, m, m))
+    for a in range(ns):
+        Phi[0, a, a] = 1.0
+    for i in range(Lmax):
+        for a in range(ns):
+            for col in range(m):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * Phi[i, b, col]
+                QPhi[i, a, col] = acc
+        for r in range(m):
+            for col in range(r, m):
+                acc = 0.0
+                for a in range(ns):
+                    acc += Phi[i, a, r] * QPhi[i, a, col]
+                Mcum[i + 1, r, col] = Mcum[i, r, col] + acc
+                Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
+        # Phi_{i+1} = A Phi_i + [0, B],  d_{i+1} = A d_i + c
+        for a in range(ns):
+            for col in range(m):
+                acc = 0.0
+                for b in range(ns):
+                    acc += A[a, b] * Phi[i, b, col]
+                Phi[i + 1, a, col] = acc
+            for b in range(nb):
+                Phi[i + 1, a, ns + b] += B[a, b]
+            acc = c[a]
+            for b in range(ns):
+                acc += A[a, b] * d[i, b]
+            d[i + 1, a] = acc
+    My = np.empty((m, m))
+    lin = np.empty(m)
+    t = np.empty(m)  # [f_b; 0]
+    Mt = np.empty(m)
+    e = np.empty(ns)
     for a in range(ns):
         xf[a] = x0[a]
+    G[:, :] = 0.0
     const = 0.0
-    urRur = 0.0
-    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
-    ncol = 0  # columns of G that can be non-zero (segments already entered)
-    for k in range(H + 1):
-        W = Q_f if k == H else Q
-        kx = k if moving_x else 0
-        for a in range(ns):
-            f[a] = xf[a] - x_ref[kx, a]
-        # W f and the first ncol columns of W G
-        for a in range(ns):
-            acc = 0.0
-            for b in range(ns):
-                acc += W[a, b] * f[b]
-            Wf[a] = acc
-            for col in range(ncol):
-                WG[a, col] = 0.0
-            for b in range(ns):
-                w = W[a, b]
-                if w != 0.0:
-                    for col in range(ncol):
-                        WG[a, col] += w * G[b, col]
-        for a in range(ns):
-            const += f[a] * Wf[a]
-        # q += 2 G' W f; upper triangle of P += 2 G' W G
-        for a in range(ns):
-            wfa = 2.0 * Wf[a]
-            for col in range(ncol):
-                gac = G[a, col]
-                if gac != 0.0:
-                    qj[col] += gac * wfa
-                    g2 = 2.0 * gac
-                    for col2 in range(col, ncol):
-                        Pj[col, col2] += g2 * WG[a, col2]
-        if k == H:
-            break
-        off = seg[k] * nb
-        # input cost of step k, on segment seg[k]
-        if k == 0 or moving_u:
+    for s in range(S):
+        k0, L = first[s], first[s + 1] - first[s]
+        off = s * nb
+        ncol = off  # columns of G that can be non-zero (segments already entered)
+        # the segment's cost in y = [x_b; u]: My, lin, and its constant
+        for r in range(m):
+            for col in range(m):
+                My[r, col] = Mcum[L, r, col]
+            lin[r] = 0.0
+        for a in range(nb):
+            for b in range(nb):
+                My[ns + a, ns + b] += L * R[a, b]
+        for i in range(L):
+            k = k0 + i
+            kx = k if moving_x else 0
+            for a in range(ns):
+                e[a] = d[i, a] - x_ref[kx, a]
+            for r in range(m):
+                acc = 0.0
+                for a in range(ns):
+                    acc += QPhi[i, a, r] * e[a]
+                lin[r] += acc
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * e[b]
+                const += e[a] * acc
             ku = k if moving_u else 0
-            urRur = 0.0
             for a in range(nb):
                 acc = 0.0
                 for b in range(nb):
                     acc += R[a, b] * u_ref[ku, b]
-                Rur[a] = acc
-                urRur += u_ref[ku, a] * acc
-        for a in range(nb):
-            qj[off + a] -= 2.0 * Rur[a]
-            for b in range(a, nb):  # upper triangle; mirrored below
-                Pj[off + a, off + b] += 2.0 * R[a, b]
-        const += urRur
-        # propagate: G <- A G + B E_s, xf <- A xf + c
-        ncol = max(ncol, off + nb)
+                lin[ns + a] -= acc
+                const += u_ref[ku, a] * acc
+        # y = T z + t with T = [G_b; E_s], t = [f_b; 0]
+        for r in range(m):
+            t[r] = xf[r] if r < ns else 0.0
+        for r in range(m):
+            acc = lin[r]
+            for a in range(ns):
+                acc += My[r, a] * t[a]
+            Mt[r] = acc  # My t + lin
         for a in range(ns):
-            acc = c[a]
+            const += t[a] * (Mt[a] + lin[a])  # t'My t + 2 t'lin
+        # WG = Mxx G (ns x ncol); P += 2 G' Mxx G (upper), 2 G' Mxu at the segment's columns
+        for a in range(ns):
+            for col in range(ncol):
+                WG[a, col] = 0.0
             for b in range(ns):
-                acc += A[a, b] * xf[b]
+                w = My[a, b]
+                if w != 0.0:
+                    for col in range(ncol):
+                        WG[a, col] += w * G[b, col]
+        for a in range(ns):
+            for col in range(ncol):
+                gac = G[a, col]
+                if gac != 0.0:
+                    g2 = 2.0 * gac
+                    for col2 in range(col, ncol):
+                        Pj[col, col2] += g2 * WG[a, col2]
+                    for b in range(nb):
+                        Pj[col, off + b] += g2 * My[a, ns + b]
+                    qj[col] += g2 * Mt[a]
+        for a in range(nb):
+            qj[off + a] += 2.0 * Mt[ns + a]
+            for b in range(a, nb):
+                Pj[off + a, off + b] += 2.0 * My[ns + a, ns + b]
+        # propagate over the segment: G <- A^L G + C_L E_s, f <- A^L f + d_L
+        for a in range(ns):
+            acc = d[L, a]
+            for b in range(ns):
+                acc += Phi[L, a, b] * xf[b]
             xn[a] = acc
             for col in range(ncol):
                 Gn[a, col] = 0.0
             for b in range(ns):
-                w = A[a, b]
+                w = Phi[L, a, b]
                 if w != 0.0:
                     for col in range(ncol):
                         Gn[a, col] += w * G[b, col]
             for b in range(nb):
-                Gn[a, off + b] += B[a, b]
+                Gn[a, off + b] = Phi[L, a, ns + b]
         for a in range(ns):
             xf[a] = xn[a]
-            for col in range(ncol):
+            for col in range(off + nb):
                 G[a, col] = Gn[a, col]
+    # terminal cost on x_H = G z + f
+    kx = H if moving_x else 0
+    for a in range(ns):
+        f[a] = xf[a] - x_ref[kx, a]
+    for a in range(ns):
+        acc = 0.0
+        for b in range(ns):
+            acc += Q_f[a, b] * f[b]
+        Wf[a] = acc
+        const += f[a] * acc
+        for col in range(n):
+            WG[a, col] = 0.0
+        for b in range(ns):
+            w = Q_f[a, b]
+            if w != 0.0:
+                for col in range(n):
+                    WG[a, col] += w * G[b, col]
+    for a in range(ns):
+        wfa = 2.0 * Wf[a]
+        for col in range(n):
+            gac = G[a, col]
+            if gac != 0.0:
+                qj[col] += gac * wfa
+                g2 = 2.0 * gac
+                for col2 in range(col, n):
+                    Pj[col, col2] += g2 * WG[a, col2]
     for col in range(n):
         for col2 in range(col + 1, n):
             Pj[col2, col] = Pj[col, col2]
