@@ -158,6 +158,10 @@ class MPC:
         horizon (the thesis's); ``"trajectory"`` (Fixed State, Taylor): each prediction
         step linearized at the last plan's prediction shifted by one step, a time-varying
         model (:mod:`slmpc.problem.ltv`), as real-time-iteration schemes do.
+    terminal : str
+        ``"Q_f"`` (default) or ``"lqr"``: the terminal weight is the Riccati
+        cost-to-go of the model linearized at the goal (:class:`~slmpc.problem.OCP`),
+        which stabilizes short horizons on open-loop unstable arms.
     split : bool
         The real-time-iteration split (:meth:`~slmpc.controllers.mpc.MPC.prepare`, :meth:`~slmpc.controllers.mpc.MPC.feedback`): the step is
         linearized, discretized and condensed at the state the last plan predicts, before
@@ -217,11 +221,12 @@ class MPC:
                  u_min=None, u_max=None, discretization: str = "zoh", integrator: str = "rk4",
                  fallback: str = "hold", on_invalid_state: str = "raise", on_error: str = "fallback",
                  history: int | None = None, time_budget: float | None = None, estimator=None,
-                 coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False, **options):
+                 coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False,
+                 terminal: str = "Q_f", **options):
         self.ocp = OCP.create(model, linearization=linearization, dt=dt, horizon=horizon, segments=segments,
                               Q=Q, R=R, Q_f=Q_f, u_min=u_min, u_max=u_max, discretization=discretization,
                               integrator=integrator, coupling_iterations=coupling_iterations,
-                              linearize_along=linearize_along)
+                              linearize_along=linearize_along, terminal=terminal)
         for label, value, choices in (("fallback", fallback, FALLBACKS),
                                       ("on_invalid_state", on_invalid_state, INVALID_STATE_POLICIES),
                                       ("on_error", on_error, ERROR_POLICIES)):

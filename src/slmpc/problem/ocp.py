@@ -38,6 +38,10 @@ STEP_MODELS = (*LINEARIZATIONS, "none")
 #: where the step's model is linearized
 LINEARIZE_ALONG = ("start", "trajectory")
 INTEGRATORS = ("rk4", "euler")
+#: where the terminal weight comes from
+TERMINALS = ("Q_f", "lqr")
+#: under terminal="lqr", the weight is made again when the goal's positions moved more than this [rad]
+LQR_REFRESH = 0.05
 
 
 def require_finite(stage: str, **arrays) -> None:
@@ -92,6 +96,14 @@ class OCP:
         Under Coupled Torque: cooperative iterations that lower the coupled
         (Fixed-State) cost after the frozen-coupling solve (:mod:`slmpc.solvers.cooperative`);
         0 (default) is the thesis's frozen coupling exactly.
+    terminal : str
+        ``"Q_f"`` (default): the terminal weight is ``Q_f``. ``"lqr"``: it is the
+        infinite-horizon cost-to-go of the model linearized at the goal (the solution
+        of the discrete algebraic Riccati equation with ``Q``, ``R`` and ``dt``; under
+        Coupled Torque each joint's block of it), the standard stabilizing terminal
+        cost: with it a short horizon holds an open-loop unstable arm (a torque-driven
+        chain above its joints) where ``Q_f = Q`` lets it drift off. Made once per goal
+        (again when the goal's positions move by more than 0.05 rad).
     """
 
     model: Model
@@ -108,11 +120,13 @@ class OCP:
     integrator: str = "rk4"
     coupling_iterations: int = 0
     linearize_along: str = "start"
+    terminal: str = "Q_f"
 
     @classmethod
     def create(cls, model: Model, linearization: str = "coupled_torque", dt: float = 0.02, horizon: int = 25,
                segments: int = 5, Q=None, R=None, Q_f=None, u_min=None, u_max=None, discretization: str = "zoh",
-               integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start") -> OCP:
+               integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start",
+               terminal: str = "Q_f") -> OCP:
         """A validated OCP. ``Q`` (default identity), ``R`` (default ``1e-3 I``) and
         ``Q_f`` (default ``Q``) may be scalars, diagonals or full matrices; ``u_min``
         and ``u_max`` default to the model's bounds. Every bad argument is a typed
@@ -144,8 +158,10 @@ class OCP:
         if linearize_along == "trajectory" and linearization not in ("fixed_state", "taylor"):
             raise ParameterError(f"linearize_along='trajectory' linearizes Fixed State or Taylor along the last "
                                  f"prediction; linearization is {linearization!r}")
+        if not isinstance(terminal, str) or terminal not in TERMINALS:
+            raise unknown_option("terminal", terminal, TERMINALS)
         return cls(model, dt, horizon, segments, _frozen(Q), _frozen(R), _frozen(Q_f), _frozen(lo), _frozen(hi),
-                   linearization, discretization, integrator, coupling_iterations, linearize_along)
+                   linearization, discretization, integrator, coupling_iterations, linearize_along, terminal)
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:
@@ -190,6 +206,37 @@ class OCP:
             u.flags.writeable = False
             data.goal_key, data.u_goal = key, u
         return data.u_goal
+
+    def terminal_weight(self, data: OCPData, x_goal: np.ndarray, u_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q_f (nx, nx), Q_f by blocks (J, ns, ns))``: the given terminal weight, or
+        under ``terminal="lqr"`` the Riccati cost-to-go at the goal (cached per goal;
+        where the linearization there is not stabilizable, ``Q_f``)."""
+        if self.terminal == "Q_f":
+            return self.Q_f, data.Q_f
+        cached = data.terminal_cache
+        pos = self.model.position_indices
+        if cached is None or np.abs(cached[0][pos] - np.asarray(x_goal)[pos]).max() > LQR_REFRESH:
+            full = self._lqr(np.asarray(x_goal, dtype=float), np.asarray(u_goal, dtype=float))
+            blocks = data.index.gather_matrix(full, "x", "x")
+            for arr in (full, blocks):
+                arr.flags.writeable = False
+            cached = data.terminal_cache = (np.array(x_goal, dtype=float), full, blocks)
+        return cached[1], cached[2]
+
+    def _lqr(self, x_goal: np.ndarray, u_goal: np.ndarray) -> np.ndarray:
+        import scipy.linalg
+
+        A, B = self.model.jacobian(x_goal, u_goal)
+        nx = self.model.nx
+        Ad, Bd, _ = DISCRETIZATIONS["zoh"](A[None], B[None], np.zeros((1, nx)), self.dt)
+        try:
+            with np.errstate(all="raise"):
+                P = scipy.linalg.solve_discrete_are(Ad[0], Bd[0], self.Q, self.R)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            return np.array(self.Q_f)
+        if not np.all(np.isfinite(P)):
+            return np.array(self.Q_f)
+        return 0.5 * (P + P.T)
 
     def target(self, data: OCPData, x_goal: np.ndarray, disturbance: np.ndarray | None = None):
         """``(x_target, u_target)``: the goal and the input that holds it, under the
@@ -285,21 +332,22 @@ class OCP:
             x_goal, u_goal = path[0][-1], path[1][-1]
         if u_start is None:
             u_start = u_goal if path is None else path[1][0]
+        Q_f, Q_f_blocks = self.terminal_weight(data, x_goal, u_goal)
         if self.nonlinear:
             model = self.model if disturbance is None else Disturbed(self.model, disturbance)
             return NonlinearProblem(model, self.dt, self.integrator, x, x_goal, u_goal[None], self.Q, self.R,
-                                    self.Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
+                                    Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
                                     self.model.nx, self.model.nu, u_start, *_one_block(path))
         if self.linearize_along == "trajectory" and guess is not None:
-            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess, path)
+            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess, path, Q_f)
         disc = self.discrete_model(data, x, u_start, disturbance)
         idx = data.index
-        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance, path) \
+        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance, path, Q_f) \
             if self.coupling_iterations else None
         blocks = (None, None) if path is None else \
             (idx.gather_state(path[0]).transpose(1, 0, 2).copy(), idx.gather_input(path[1]).transpose(1, 0, 2).copy())
         return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
-                             data.Q, data.R, data.Q_f, data.lo, data.hi, self.horizon, self.segments,
+                             data.Q, data.R, Q_f_blocks, data.lo, data.hi, self.horizon, self.segments,
                              self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks)
 
     def _path(self, reference, disturbance):
@@ -319,7 +367,7 @@ class OCP:
             require_finite("the reference under the disturbance", x_path=x_path, u_path=u_path)
         return x_path, u_path
 
-    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess, path=None):
+    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess, path=None, Q_f=None):
         """The LTV step problem along the last plan shifted by one step (:mod:`.ltv`)."""
         from .ltv import LTVProblem
 
@@ -344,11 +392,13 @@ class OCP:
         Ad, Bd, cd = DISCRETIZATIONS[self.discretization](A, B, c, self.dt)
         require_finite(f"discretization {self.discretization!r}", Ad=Ad, Bd=Bd, cd=cd)
         data.factorization = None
+        Q_f = self.Q_f if Q_f is None else Q_f
         return LTVProblem(Ad, Bd, cd, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
-                          self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
+                          self.R[None], Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
                           u_start, *_one_block(path))
 
-    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, path=None) -> LinearProblem:
+    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, path=None,
+                 Q_f=None) -> LinearProblem:
         """The step on the full Fixed-State model (one block), from the factorization the
         Coupled-Torque transcription just made."""
         _, factorization = data.factorization
@@ -361,8 +411,9 @@ class OCP:
         full = full_block(self.model.nx, self.model.nu)
         disc = DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd), full,
                               self.dt, self.discretization)
+        Q_f = self.Q_f if Q_f is None else Q_f
         return LinearProblem(disc, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
-                             self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
+                             self.R[None], Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
                              self.segments, self.model.nx, self.model.nu, u_start, None, 0, *_one_block(path))
 
     def discrete_model(self, data: OCPData, x: np.ndarray, u_start: np.ndarray,
@@ -429,6 +480,8 @@ class OCPData:
     reference_cache : tuple or None
         ``(reference, {i: (x_r, u_r)})``: the points of the reference being tracked
         on the grid ``t = i dt`` (:meth:`OCP.reference_window`).
+    terminal_cache : tuple or None
+        ``(x_goal, Q_f, Q_f by blocks)`` under ``terminal="lqr"`` (:meth:`OCP.terminal_weight`).
     """
 
     index: BlockIndex
@@ -443,6 +496,7 @@ class OCPData:
     factorization: tuple | None = None
     step_model: tuple | None = None
     reference_cache: tuple | None = None
+    terminal_cache: tuple | None = None
 
     @property
     def n_blocks(self) -> int:

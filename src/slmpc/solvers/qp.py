@@ -496,11 +496,13 @@ class QPSolver(Solver):
                 result = SolveResult(u=start, cost=float("nan"), status=Status.SOLVED,
                                      message=f"frozen coupling failed ({result.status}: {result.message}); "
                                              "iterating from the warm start", info=result.info)
-            result = self._cooperate(problem, result, t0)
+            result = self._cooperate(problem, result, t0, None if cold else z0)
         return result
 
-    def _cooperate(self, problem: LinearProblem, frozen: SolveResult, t0: float) -> SolveResult:
-        """Iterated Coupled Torque: lower the coupled cost from the frozen-coupling plan
+    def _cooperate(self, problem: LinearProblem, frozen: SolveResult, t0: float, warm=None) -> SolveResult:
+        """Iterated Coupled Torque: lower the coupled cost from the frozen-coupling plan,
+        or from the last step's plan shifted (``warm``, block layout ``(J, S nb)``) when
+        that is lower on the coupled cost, so that iterations add up over the steps
         (:mod:`slmpc.solvers.cooperative`); the result's cost and prediction are the
         coupled model's, ``info["coupling"]`` the costs and steps of the iterations."""
         from .cooperative import block_variables, cooperate
@@ -523,12 +525,17 @@ class QPSolver(Solver):
                 return _kernels().box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
             return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
-        run = cooperate(P[0], q[0], float(const[0]), lo, hi, frozen.u.reshape(-1), var, mask, problem.iterations,
-                        box)
+        start, started = frozen.u.reshape(-1), "frozen"
+        if warm is not None:
+            shifted = np.clip(problem.to_full(np.asarray(warm).reshape(problem.n_blocks, S, problem.block_inputs))
+                              .reshape(-1), lo, hi)
+            if np.all(np.isfinite(shifted)) and not (_quadratic(P[0], q[0], start) <= _quadratic(P[0], q[0], shifted)):
+                start, started = shifted, "warm"
+        run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
         U = np.clip(run.z.reshape(S, nu), full.lo[0], full.hi[0])
         cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
-                                           "frozen_block_cost": frozen.cost})
+                                           "frozen_block_cost": frozen.cost, "start": started})
         return SolveResult(u=U, cost=cost, status=frozen.status,
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
@@ -712,6 +719,12 @@ class QPSolver(Solver):
             x, success = np.full(J * n, np.nan), False
             status = Status.SOLVER_FAILED if status.success else status
         return np.array(x, dtype=float).reshape(J, n), int(result.info.iter), status, success, message
+
+
+def _quadratic(P: np.ndarray, q: np.ndarray, z: np.ndarray) -> float:
+    """``1/2 z'P z + q'z`` (NaN for a non-finite plan)."""
+    with np.errstate(all="ignore"):
+        return float(0.5 * z @ P @ z + q @ z)
 
 
 class PreparedQP:
