@@ -48,7 +48,9 @@ def _tasks(quick: bool):
     weights = dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01)
     tasks = {
         "7-joint chain, inner PD": (slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0), None, q0, qg, weights, 3.0),
-        "7-joint chain, torque": (arm, None, q0, qg, {**weights, "u_min": -150.0, "u_max": 150.0}, 3.0),
+        # open-loop unstable at torque level: the LQR terminal weight makes the short horizon hold
+        "7-joint chain, torque": (arm, None, q0, qg, {**weights, "u_min": -150.0, "u_max": 150.0,
+                                                      "terminal": "lqr"}, 3.0),
     }
     panda = slmpc.robots.inner_pd(slmpc.robots.load("panda"), kp=20.0, kd=6.0)
     tasks["Panda (MuJoCo plant)"] = (panda, "mujoco", np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]),

@@ -67,8 +67,10 @@ class InnerPD(Model):
                     f"gravity_compensation arm has {gravity_compensation.n} joints, expected {arm.n}"
                 )
             self._g_hat = gravity_compensation.gravity
+            self._g_hat_arm = gravity_compensation
         elif isinstance(gravity_compensation, bool):
             self._g_hat = arm.gravity if gravity_compensation else (lambda q: np.zeros_like(np.asarray(q, dtype=float)))
+            self._g_hat_arm = arm if gravity_compensation else None
         else:
             raise ArgumentTypeError(
                 f"gravity_compensation must be a bool or a RigidArm, got {type(gravity_compensation).__name__}"
@@ -110,6 +112,25 @@ class InnerPD(Model):
 
     def dynamics(self, x, u, tau_ext=None):
         return self.arm.dynamics(x, self.torque(x, u), tau_ext)
+
+    def jacobian(self, x, u, eps: float = 1e-6):
+        """``(df/dx, df/du)`` by the chain rule through the PD torque,
+        ``tau = K_p (u - q) - K_d q' + g_hat(q)``, on the arm's Jacobian: analytic
+        where the arm's is and the torque is inside its bounds, central differences of
+        the whole dynamics otherwise (a clipped torque, an arm without derivatives)."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if type(self.arm).jacobian is Model.jacobian:
+            return Model.jacobian(self, x, u, eps)
+        n = self.n
+        q = x[:n]
+        tau = self.kp * (u - q) - self.kd * x[n:] + self._g_hat(q)
+        if self._clip and np.any((tau <= self.arm.u_min) | (tau >= self.arm.u_max)):
+            return Model.jacobian(self, x, u, eps)
+        Jx_arm, Ju_arm = self.arm.jacobian(x, tau)
+        dtau_dx = np.hstack([-np.diag(self.kp), -np.diag(self.kd)])
+        if self._g_hat_arm is not None:
+            dtau_dx[:, :n] += self._g_hat_arm.gravity_jacobian(q)
+        return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
     def factorized(self, x):
         A0, B0, c0 = self.arm.factorized(x)

@@ -76,6 +76,18 @@ class RigidArm(Model):
         """Generalized gravity ``g(q)`` (left-hand side of the manipulator equation)."""
 
     @abstractmethod
+    def gravity_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``dg/dq`` (``(n, n)``): central differences of :meth:`gravity`; arms with a
+        closed form override it."""
+        q = np.asarray(q, dtype=float)
+        h = 1e-6 * np.maximum(1.0, np.abs(q))
+        out = np.empty((self.n, self.n))
+        for i in range(self.n):
+            dq = np.zeros(self.n)
+            dq[i] = h[i]
+            out[:, i] = (self.gravity(q + dq) - self.gravity(q - dq)) / (2 * h[i])
+        return out
+
     def potential_energy(self, q: np.ndarray) -> np.ndarray:
         """Gravitational potential energy, ``(...,)``."""
 
@@ -224,6 +236,51 @@ class PlanarChain(RigidArm):
     def potential_energy(self, q):
         th = self._theta(np.asarray(q, dtype=float))
         return self.g * np.sum(self._mu * np.sin(th), axis=-1)
+
+    def gravity_jacobian(self, q):
+        """``dg/dq = -L^T diag(g mu o sin theta) L`` (``(n, n)``)."""
+        th = self._theta(np.asarray(q, dtype=float))
+        return -(self._L.T * (self.g * self._mu * np.sin(th))) @ self._L
+
+    def inverse_dynamics_derivatives(self, q, qd, qdd) -> tuple[np.ndarray, np.ndarray]:
+        """``(dtau/dq, dtau/dq')`` (each ``(n, n)``) of ``tau = D q'' + C q' + F_v q' + g``
+        at ``(q, q', q'')``, in closed form.
+
+        In absolute angles ``theta = L q`` (rates ``w = L q'``, ``a = L q''``),
+        ``tau = L^T h + F_v q'`` with ``h = (M o cos Dth) a + (M o sin Dth) w^2 + I_z a
+        + g mu o cos theta`` and ``Dth[a, b] = theta_a - theta_b``; so
+        ``dh_a/dtheta_c = M_ac (sin Dth_ac a_c - cos Dth_ac w_c^2)`` off the diagonal,
+        minus their row sum and ``g mu_a sin theta_a`` on it, ``dh_a/dw_c = 2 M_ac
+        sin Dth_ac w_c``, and ``dtau/dq = L^T dh/dtheta L``, ``dtau/dq' = L^T dh/dw L + F_v``.
+        """
+        L = self._L
+        th = self._theta(np.asarray(q, dtype=float))
+        w, a = L @ np.asarray(qd, dtype=float), L @ np.asarray(qdd, dtype=float)
+        delta = th[:, None] - th[None, :]
+        S, C = self._M * np.sin(delta), self._M * np.cos(delta)
+        K = S * a[None, :] - C * (w * w)[None, :]
+        np.fill_diagonal(K, 0.0)
+        H_th = K - np.diag(K.sum(axis=1) + self.g * self._mu * np.sin(th))
+        H_w = 2.0 * S * w[None, :]
+        return L.T @ H_th @ L, L.T @ H_w @ L + np.diag(self.friction)
+
+    def jacobian(self, x, u, eps: float | None = None):
+        """Analytic ``(df/dx, df/du)``: ``dq''/dq = -D^-1 dtau/dq``,
+        ``dq''/dq' = -D^-1 dtau/dq'`` (:meth:`inverse_dynamics_derivatives` at the
+        acceleration the torque gives), ``dq''/du = D^-1``. ``eps`` is ignored."""
+        n = self.n
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        q, qd = x[:n], x[n:]
+        Dinv = np.linalg.inv(self.mass_matrix(q))
+        qdd = Dinv @ (u - self.bias(q, qd))
+        dq, dqd = self.inverse_dynamics_derivatives(q, qd, qdd)
+        Jx = np.zeros((2 * n, 2 * n))
+        Jx[:n, n:] = np.eye(n)
+        Jx[n:, :n] = -Dinv @ dq
+        Jx[n:, n:] = -Dinv @ dqd
+        Ju = np.zeros((2 * n, n))
+        Ju[n:] = Dinv
+        return Jx, Ju
 
     def joint_positions(self, q) -> np.ndarray:
         """Cartesian positions of the base, each joint and the tip: ``(..., n + 1, 2)``."""

@@ -314,6 +314,13 @@ class UrdfArm(RigidArm):
         """``g(q)`` by ``computeGeneralizedGravity``: ``(..., n) -> (..., n)``."""
         return self._map(self._gravity, (self.n,), q)
 
+    def gravity_jacobian(self, q):
+        """``dg/dq`` (``(n, n)``) by ``computeGeneralizedGravityDerivatives``."""
+        import pinocchio as pin
+
+        q = np.ascontiguousarray(q, dtype=float)
+        return np.array(pin.computeGeneralizedGravityDerivatives(self.pin_model, self.pin_data, q))
+
     def _potential(self, q):
         import pinocchio as pin
 
