@@ -35,7 +35,27 @@ SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 # ----------------------------------------------------------------------------------------
 # per block
 @njit(cache=True)
-def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, Rur):
+def _segment_workspace(seg, segments, ns, nb):
+    """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
+    segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
+    ``Q Phi (Lmax, ns, m)``, ``M_L (Lmax + 1, m, m)``, ``My (m, m)`` and four
+    ``(m,)``/``(ns,)`` vectors, ``m = ns + nb``."""
+    H = seg.shape[0]
+    first = np.zeros(segments + 1, dtype=np.int64)
+    for k in range(H):
+        first[seg[k] + 1] = k + 1
+    for s in range(1, segments + 1):
+        first[s] = max(first[s], first[s - 1])
+    Lmax = 0
+    for s in range(segments):
+        Lmax = max(Lmax, first[s + 1] - first[s])
+    m = ns + nb
+    return (first, np.zeros((Lmax + 1, ns, m)), np.zeros((Lmax + 1, ns)), np.zeros((max(Lmax, 1), ns, m)),
+            np.zeros((Lmax + 1, m, m)), np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m), np.empty(ns))
+
+
+@njit(cache=True)
+def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws):
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
     ``x_ref`` is ``(1, ns)`` (a fixed goal) or ``(H + 1, ns)`` (a reference per
@@ -58,20 +78,12 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     S = n // nb
     m = ns + nb
     moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
-    # segment starts and lengths
-    first = np.zeros(S + 1, dtype=np.int64)
-    for k in range(H):
-        first[seg[k] + 1] = k + 1
-    for s in range(1, S + 1):
-        first[s] = max(first[s], first[s - 1])
-    Lmax = 0
-    for s in range(S):
-        Lmax = max(Lmax, first[s + 1] - first[s])
+    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e = ws  # t = [f_b; 0], Mt = My t + lin
+    Lmax = Phi.shape[0] - 1
     # Phi_i, d_i for i = 0 .. Lmax, Q Phi_i, and the cumulative M_L
-    Phi = np.zeros((Lmax + 1, ns, m))
-    d = np.zeros((Lmax + 1, ns))
-    QPhi = np.zeros((Lmax, ns, m))
-    Mcum = np.zeros((Lmax + 1, m, m))
+    Phi[0] = 0.0
+    d[0] = 0.0
+    Mcum[0] = 0.0
     for a in range(ns):
         Phi[0, a, a] = 1.0
     for i in range(Lmax):
@@ -101,11 +113,6 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             for b in range(ns):
                 acc += A[a, b] * d[i, b]
             d[i + 1, a] = acc
-    My = np.empty((m, m))
-    lin = np.empty(m)
-    t = np.empty(m)  # [f_b; 0]
-    Mt = np.empty(m)
-    e = np.empty(ns)
     for a in range(ns):
         xf[a] = x0[a]
     G[:, :] = 0.0
@@ -476,10 +483,11 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     q = np.zeros((J, n))
     const = np.zeros(J)
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf, Rur = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(nb)
+    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    ws = _segment_workspace(seg, segments, ns, nb)
     for j in range(J):
         const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, Rur)
+                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws)
     return P, q, const
 
 
@@ -588,7 +596,8 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     Pj, qj = np.empty((n, n)), np.empty(n)
     lo, hi = np.empty(n), np.empty(n)
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf, Rur = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(nb)
+    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    ws = _segment_workspace(seg, segments, ns, nb)
     g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     L = np.empty((n, n))
     free = np.empty(n, dtype=np.int64)
@@ -605,7 +614,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
         Pj[:, :] = 0.0
         qj[:] = 0.0
         _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, Rur)
+                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws)
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):
