@@ -358,3 +358,12 @@ def test_panda_draws_a_10_cm_circle_in_mujoco_within_5_mm():
     summary = script["run"](examples / "panda_circle.toml", duration=4.0)
     assert summary["hand_error_m"]["rms"] < 5e-3
     assert summary["fallback_steps"] == 0
+
+
+def test_hil_refuses_a_reference_config_clearly():
+    from pathlib import Path
+
+    from slmpc.realtime.hil import load_spec
+
+    with pytest.raises(ConfigError, match="slmpc hil runs a config's fixed goal"):
+        load_spec(Path(__file__).resolve().parent.parent / "examples" / "two_link_tracking.toml")

@@ -58,6 +58,9 @@ def load_spec(config, solver: str | None = None):
     raw = configs.load_toml(config)
     if solver is not None:
         raw.setdefault("controller", {})["solver"] = solver
+    if "reference" in raw:
+        raise configs.ConfigError("slmpc hil runs a config's fixed goal; a [reference] to track is for slmpc run "
+                                  "(the HIL loop does not carry the reference's time yet)")
     return configs.build(raw)
 
 
