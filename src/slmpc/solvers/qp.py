@@ -20,14 +20,23 @@ Backends:
 
 - ``"osqp"``: one OSQP problem (``osqp`` 1.x) with the blocks' Hessians on the
   diagonal, set up once per problem size and then updated (``Px``, ``q``, ``l``, ``u``)
-  and warm-started each step. Default for one block (Fixed State, Taylor).
+  and warm-started each step. The fallback: ``"auto"`` and ``"daqp"`` hand it a step
+  they failed.
 - ``"batched"``: every block's box QP at once by projected Newton (a Newton step on
   the variables not held at a bound, Armijo backtracking along the projection arc;
   exact once the active set is found, usually in a few iterations), with a primal
   active-set method taking over where projected Newton stalls (see :func:`~slmpc.solvers.qp.box_qp`).
   Compiled with Numba (one fused kernel per step: condense, solve, roll out); the
   vectorized NumPy version (``jit=False``) is its independent second implementation.
-  Default for several blocks (Coupled Torque).
+  What ``"auto"`` runs, for one block (Fixed State, Taylor) and several (Coupled
+  Torque): the fastest correct solver of every warm-started class of step QPs in
+  ``benchmarks/bench_qp_backends.py`` (against OSQP, DAQP, PIQP and ProxQP).
+- ``"daqp"``: DAQP's dual active-set method on each block (the ``qp`` extra;
+  ``slmpc.solvers._dense_backends``), set up once per problem size, then updated and
+  hot-started from its last active set; OSQP solves the step when DAQP fails. The
+  fastest where every step starts cold (``warm_start=False``) on one block with many
+  active bounds (the 70 variables of a 7-joint chain: 2.4 times faster than batched);
+  about half as fast as batched when warm-started.
 
 With every bound infinite the QP is solved in closed form (``P z = -q``, batched).
 
@@ -50,7 +59,7 @@ from ..errors import ArgumentTypeError, ShapeError, unknown_option
 from ..problem import LinearProblem, LTVProblem, segment_of_step
 from .base import Capabilities, SolveResult, Solver, Status
 
-BACKENDS = ("auto", "osqp", "batched")
+BACKENDS = ("auto", "osqp", "batched", "daqp")
 #: OSQP's infinity; bounds beyond it are clipped
 OSQP_INFTY = 1e30
 #: default (eps_abs, eps_rel) per backend
@@ -370,7 +379,9 @@ class QPSolver(Solver):
     warm_start : bool
         Start from the previous (shifted) solution; off, every solve starts cold.
     backend : str
-        ``"auto"`` (OSQP for one block, batched for several), ``"osqp"`` or ``"batched"``.
+        ``"auto"`` (batched, and OSQP for a step it fails), ``"osqp"``, ``"batched"`` or
+        ``"daqp"`` (the ``qp`` extra). DAQP takes ``eps_abs`` as its primal tolerance
+        (its stationarity is exact on its working set).
     polish : bool
         OSQP solution polishing. Off by default: osqp 1.x prints "Polishing not
         needed" on every solve without active bounds, whatever ``verbose`` says
@@ -409,6 +420,10 @@ class QPSolver(Solver):
             raise ArgumentTypeError(f"jit must be a bool or None, got {type(jit).__name__} {jit!r}")
         if not isinstance(backend, str) or backend not in BACKENDS:
             raise unknown_option("QP backend", backend, BACKENDS)
+        if backend == "daqp":
+            from .._optional import require
+
+            require("daqp", 'QPSolver(backend="daqp")')
         self.warm_start = bool(warm_start)
         self.polish = bool(polish)
         self.backend = backend
@@ -424,17 +439,16 @@ class QPSolver(Solver):
         super().setup(ocp)
 
     def reset(self) -> None:
-        """Drop the OSQP workspace (the next solve sets it up again)."""
+        """Drop the OSQP and DAQP workspaces (the next solve sets them up again)."""
         self._osqp = None
+        self._daqp = None
         self._osqp_key: tuple | None = None
         self._pattern = None
 
     # ------------------------------------------------------------------------------------
     def backend_for(self, problem: LinearProblem) -> str:
-        """The backend that solves ``problem``: ``"osqp"`` or ``"batched"``."""
-        if self.backend != "auto":
-            return self.backend
-        return "osqp" if problem.n_blocks == 1 else "batched"
+        """The backend that solves ``problem`` first: ``"osqp"``, ``"batched"`` or ``"daqp"``."""
+        return "batched" if self.backend == "auto" else self.backend
 
     def tolerances(self, backend: str) -> tuple[float, float]:
         """``(eps_abs, eps_rel)`` that ``backend`` runs with."""
@@ -479,6 +493,8 @@ class QPSolver(Solver):
             result = self._solve_jit(problem, z0, t0)
         else:
             result = self._solve_stepwise(problem, z0, cold, backend, use_jit, t0)
+        if self.backend == "auto" and not result.success:
+            result = self._fall_back_to_osqp(problem, z0, cold, use_jit, t0, result)
         if problem.coupled is not None and problem.iterations > 0:
             if not result.success or not np.all(np.isfinite(result.u)):
                 # the frozen blocks failed (an unstable block at torque level): the iterations
@@ -490,6 +506,13 @@ class QPSolver(Solver):
                                      message=f"frozen coupling failed ({result.status}: {result.message}); "
                                              "iterating from the warm start", info=result.info)
             result = self._cooperate(problem, result, t0)
+        return result
+
+    def _fall_back_to_osqp(self, problem, z0, cold, use_jit, t0, failed: SolveResult) -> SolveResult:
+        """OSQP on a step the batched solver failed (``info["fallback"]``, both messages)."""
+        result = self._solve_stepwise(problem, z0, cold, "osqp", use_jit, t0)
+        result.info["fallback"] = "osqp"
+        result.message = f"batched: {failed.status} ({failed.message}); {result.message}"
         return result
 
     def _cooperate(self, problem: LinearProblem, frozen: SolveResult, t0: float) -> SolveResult:
@@ -622,9 +645,33 @@ class QPSolver(Solver):
             info["residual"] = float(residual.max())
             info["block_iterations"] = block_iterations
             return (z, *_batched_outcome(block_iterations, codes, n))
+        if backend == "daqp":
+            return self._solve_daqp(P, q, lo, hi, z0, cold, info)
         z, iterations, status, success, message = self._solve_osqp(P, q, lo, hi, z0, cold, info)
         info["block_iterations"] = np.full(J, iterations, dtype=np.int64)
         return z, iterations, status, success, message
+
+    def _solve_daqp(self, P, q, lo, hi, z0, cold, info):
+        """DAQP on each block (``slmpc.solvers._dense_backends.DAQPBox``); where a
+        block fails, OSQP solves the step (``info["fallback"]``)."""
+        if self._daqp is None:
+            from ._dense_backends import DAQPBox
+
+            self._daqp = DAQPBox(*self.tolerances("daqp"), self.max_iter, self.warm_start)
+        J, n = q.shape
+        out = self._daqp.solve(P, q, lo, hi, cold)
+        if out.codes.max() == 0:
+            info["residual"] = float(out.residual.max())
+            info["block_iterations"] = out.iterations
+            iterations = int(out.iterations.max())
+            return out.z, iterations, Status.SOLVED, True, f"DAQP: {J} block(s) of {n} variables solved in " \
+                                                            f"{iterations} iterations"
+        failed = np.flatnonzero(out.codes).tolist()
+        info["fallback"] = "osqp"
+        info["daqp_status"] = out.raw
+        z, iterations, status, success, message = self._solve_osqp(P, q, lo, hi, z0, cold, info)
+        info["block_iterations"] = np.full(J, iterations, dtype=np.int64)
+        return z, iterations, status, success, f"DAQP failed in block(s) {failed} ({out.raw[failed[0]]}); {message}"
 
     # ------------------------------------------------------------------------------------
     def _solve_jit(self, problem: LinearProblem, z0: np.ndarray, t0: float) -> SolveResult:
