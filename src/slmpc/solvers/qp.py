@@ -35,7 +35,7 @@ Backends:
   ``slmpc.solvers._dense_backends``), set up once per problem size, then updated and
   hot-started from its last active set; OSQP solves the step when DAQP fails. The
   fastest where every step starts cold (``warm_start=False``) on one block with many
-  active bounds (the 70 variables of a 7-joint chain: 2.4 times faster than batched);
+  active bounds (the 70 variables of a 7-joint chain: 2.1 to 2.3 times batched's speed);
   about half as fast as batched when warm-started.
 
 With every bound infinite the QP is solved in closed form (``P z = -q``, batched).
