@@ -23,6 +23,9 @@ _PACKAGES = {
     "mujoco": ("mujoco", "robots"),
     "example_robot_data": ("example-robot-data", "robots"),
     "casadi": ("casadi", "bench"),
+    "daqp": ("daqp", "qp"),
+    "piqp": ("piqp", "qp"),
+    "proxsuite": ("proxsuite", "qp"),
     "optuna": ("optuna", "tune"),
     "distributed": ("distributed", "tune"),
 }
