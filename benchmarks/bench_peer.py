@@ -1,6 +1,8 @@
-"""Every slmpc controller against a CasADi + IPOPT NMPC on the 7-joint reach.
+"""Every slmpc controller against the peers on a 7-joint reach: CasADi + IPOPT NMPC,
+acados SQP-RTI and a plain Taylor-LTV + OSQP MPC.
 
-    python benchmarks/bench_peer.py [--quick] [--duration S] [--out PATH]
+    python benchmarks/bench_peer.py [--task zigzag|chain|chain-pd] [--quick] [--duration S]
+                                    [--acados-full] [--out PATH]
 
 The code lives in :mod:`slmpc.bench.peer` (so ``slmpc bench`` runs it from an install).
 """
