@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..linearization.blocks import BlockIndex, full_block
+from .limits import StateLimits, penalized
 from .step import StepProblem
 
 
@@ -40,6 +41,9 @@ class LTVProblem(StepProblem):
     Q, Q_f : (1, nx, nx) arrays; R : (1, nu, nu) array
     horizon, segments, nx, nu : int
     u_start : (nu,) array or None
+    state_limits : StateLimits or None
+        Joint limits on the predicted states (one block); the rollout's cost carries
+        their penalty.
     """
 
     As: np.ndarray
@@ -58,6 +62,7 @@ class LTVProblem(StepProblem):
     nx: int
     nu: int
     u_start: np.ndarray | None = None
+    state_limits: StateLimits | None = None
     coupled = None
     iterations = 0
     n_blocks = 1
@@ -82,7 +87,7 @@ class LTVProblem(StepProblem):
             X[k + 1, 0] = x
         e = x - xr
         cost += np.einsum("pi,pi->p", e @ self.Q_f[0], e)
-        return cost[None], X
+        return penalized(self.state_limits, cost[None], X)
 
     def to_full(self, Ub: np.ndarray) -> np.ndarray:
         return Ub[0]

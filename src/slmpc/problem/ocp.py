@@ -2,7 +2,8 @@
 
 :class:`OCP` is the description: the model, the step ``dt``, the horizon and its
 segments, the weights of eq. (3.7), the input bounds, and how each step's model is
-made (linearization, discretization, integrator). It validates itself once and
+made (linearization, discretization, integrator), and the joint limits on the
+predicted states (:mod:`.limits`). It validates itself once and
 nothing mutates it (its arrays are read-only). What a step needs that does not change
 between steps (the joint partition's block layout, each block's share of the weights
 and bounds, the warm start's shift) is made once by :meth:`OCP.create_data`, the
@@ -31,6 +32,7 @@ from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
 from ..linearization.blocks import BlockIndex, full_block, partition_blocks
 from ..models.base import Model
+from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
 #: the step models an OCP can transcribe: chapter 4's linearizations, or the full model
@@ -92,6 +94,15 @@ class OCP:
         Under Coupled Torque: cooperative iterations that lower the coupled
         (Fixed-State) cost after the frozen-coupling solve (:mod:`slmpc.solvers.cooperative`);
         0 (default) is the thesis's frozen coupling exactly.
+    q_min, q_max, qd_max : (n,) arrays
+        Joint limits on the predicted states, ``q_min <= q <= q_max`` and
+        ``|q'| <= qd_max`` (``+-inf``: no limit; all infinite with ``limits="none"``).
+    limits : str
+        ``"none"`` (default), ``"soft"`` (an exact L1 penalty with slacks: always
+        feasible) or ``"hard"`` (constraints): :mod:`slmpc.problem.limits`.
+    limit_weight : float
+        The penalty weight ``rho``; exact when it exceeds the hard constraints'
+        largest multiplier.
     """
 
     model: Model
@@ -108,14 +119,24 @@ class OCP:
     integrator: str = "rk4"
     coupling_iterations: int = 0
     linearize_along: str = "start"
+    q_min: np.ndarray | None = None
+    q_max: np.ndarray | None = None
+    qd_max: np.ndarray | None = None
+    limits: str = "none"
+    limit_weight: float | None = None
 
     @classmethod
     def create(cls, model: Model, linearization: str = "coupled_torque", dt: float = 0.02, horizon: int = 25,
                segments: int = 5, Q=None, R=None, Q_f=None, u_min=None, u_max=None, discretization: str = "zoh",
-               integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start") -> OCP:
+               integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start",
+               q_min=None, q_max=None, qd_max=None, limits: str = "none", limit_weight=None) -> OCP:
         """A validated OCP. ``Q`` (default identity), ``R`` (default ``1e-3 I``) and
         ``Q_f`` (default ``Q``) may be scalars, diagonals or full matrices; ``u_min``
-        and ``u_max`` default to the model's bounds. Every bad argument is a typed
+        and ``u_max`` default to the model's bounds. With ``limits="soft"`` or
+        ``"hard"``, ``q_min``, ``q_max``, ``qd_max`` (numbers or ``(n,)`` arrays)
+        default to the model's own joint limits (a URDF's) and ``limit_weight`` to
+        :data:`~slmpc.problem.limits.DEFAULT_LIMIT_WEIGHT`
+        (:func:`~slmpc.problem.limits.joint_limits`). Every bad argument is a typed
         error naming it (:mod:`slmpc.errors`)."""
         if not isinstance(model, Model):
             raise ArgumentTypeError(f"model must be an slmpc Model, got {type(model).__name__}")
@@ -144,8 +165,13 @@ class OCP:
         if linearize_along == "trajectory" and linearization not in ("fixed_state", "taylor"):
             raise ParameterError(f"linearize_along='trajectory' linearizes Fixed State or Taylor along the last "
                                  f"prediction; linearization is {linearization!r}")
+        q_lo, q_hi, qd_hi, limits, limit_weight = joint_limits(model, q_min, q_max, qd_max, limits, limit_weight)
+        if limits != "none" and coupling_iterations:
+            raise ParameterError(f"coupling_iterations ({coupling_iterations}) iterate a box-constrained coupled "
+                                 f"QP, which has no state limits; with limits={limits!r} use coupling_iterations=0")
         return cls(model, dt, horizon, segments, _frozen(Q), _frozen(R), _frozen(Q_f), _frozen(lo), _frozen(hi),
-                   linearization, discretization, integrator, coupling_iterations, linearize_along)
+                   linearization, discretization, integrator, coupling_iterations, linearize_along,
+                   _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight)
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:
@@ -157,6 +183,11 @@ class OCP:
     def nonlinear(self) -> bool:
         """Whether each step keeps the full nonlinear model (``linearization="none"``)."""
         return self.linearization == "none"
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_lo, x_hi)``, ``(nx,)``: the joint limits as bounds on the state
+        (``+-inf`` where free, everywhere with ``limits="none"``)."""
+        return state_bounds(self.model, self.q_min, self.q_max, self.qd_max)
 
     # ------------------------------------------------------------------------------------
     def create_data(self) -> OCPData:
@@ -175,7 +206,14 @@ class OCP:
                   "lo": lo, "hi": hi}
         for arr in blocks.values():
             arr.flags.writeable = False
-        return OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
+        data = OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
+        if self.limits != "none":
+            x_lo, x_hi = self.state_bounds()
+            hard = self.limits == "hard"
+            data.state_limits = StateLimits.for_blocks(index, x_lo, x_hi, self.limit_weight, hard)
+            data.full_limits = StateLimits.for_blocks(full_block(model.nx, model.nu), x_lo, x_hi,
+                                                      self.limit_weight, hard)
+        return data
 
     def goal_input(self, data: OCPData, x_goal: np.ndarray) -> np.ndarray:
         """The equilibrium input of ``x_goal``, clipped to the bounds (cached per goal).
@@ -241,7 +279,7 @@ class OCP:
             model = self.model if disturbance is None else Disturbed(self.model, disturbance)
             return NonlinearProblem(model, self.dt, self.integrator, x, x_goal, u_goal[None], self.Q, self.R,
                                     self.Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
-                                    self.model.nx, self.model.nu, u_start)
+                                    self.model.nx, self.model.nu, u_start, state_limits=data.full_limits)
         if self.linearize_along == "trajectory" and guess is not None:
             return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess)
         disc = self.discrete_model(data, x, u_start, disturbance)
@@ -249,7 +287,8 @@ class OCP:
         coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance) if self.coupling_iterations else None
         return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
                              data.Q, data.R, data.Q_f, data.lo, data.hi, self.horizon, self.segments,
-                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations)
+                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations,
+                             state_limits=data.state_limits)
 
     def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess):
         """The LTV step problem along the last plan shifted by one step (:mod:`.ltv`)."""
@@ -278,7 +317,7 @@ class OCP:
         data.factorization = None
         return LTVProblem(Ad, Bd, cd, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
                           self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
-                          u_start)
+                          u_start, state_limits=data.full_limits)
 
     def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance) -> LinearProblem:
         """The step on the full Fixed-State model (one block), from the factorization the
@@ -358,6 +397,9 @@ class OCPData:
     step_model : tuple or None
         ``(x, AffineBlocks, Ad, Bd, cd)``: the last step's linearized and discretized
         model by blocks, the prediction model of a Coupled-Torque estimator.
+    state_limits, full_limits : StateLimits or None
+        The joint limits in the block layout, and on the full state (one block: the
+        nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
     """
 
     index: BlockIndex
@@ -371,6 +413,8 @@ class OCPData:
     u_goal: np.ndarray | None = None
     factorization: tuple | None = None
     step_model: tuple | None = None
+    state_limits: StateLimits | None = None
+    full_limits: StateLimits | None = None
 
     @property
     def n_blocks(self) -> int:

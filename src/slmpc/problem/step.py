@@ -26,6 +26,7 @@ import numpy as np
 
 from ..discretization import DiscreteBlocks
 from ..linearization.blocks import BlockIndex
+from .limits import StateLimits, penalized
 
 
 @lru_cache(maxsize=64)
@@ -128,6 +129,9 @@ class LinearProblem(StepProblem):
         one block, whose cost the cooperative iterations lower.
     iterations : int
         Cooperative iterations asked for (0: the thesis's frozen coupling).
+    state_limits : StateLimits or None
+        Joint position and speed limits on the predicted block states
+        (:mod:`slmpc.problem.limits`); the rollout's cost carries their penalty.
     """
 
     model: DiscreteBlocks
@@ -146,6 +150,7 @@ class LinearProblem(StepProblem):
     u_start: np.ndarray | None = None
     coupled: LinearProblem | None = None
     iterations: int = 0
+    state_limits: StateLimits | None = None
 
     @property
     def index(self) -> BlockIndex:
@@ -183,7 +188,7 @@ class LinearProblem(StepProblem):
             X[k + 1] = x
         e = x - xr
         cost += np.einsum("jpi,jpi->jp", e @ self.Q_f, e)
-        return cost, X
+        return penalized(self.state_limits, cost, X)
 
     def to_full(self, Ub: np.ndarray) -> np.ndarray:
         """One candidate per block ``(J, S, nb)`` -> full ``(S, nu)``."""
@@ -204,7 +209,7 @@ class NonlinearProblem(StepProblem):
     Candidates are rolled out through ``model.dynamics_batch`` with explicit Euler or
     RK4 over each ``dt``. Same cost and segment layout as :class:`LinearProblem`, with
     a single block (so ``x0`` and ``x_ref`` are ``(nx,)``, ``u_ref``, ``lo`` and ``hi``
-    are ``(1, nu)``).
+    are ``(1, nu)``); ``state_limits`` (one block) adds its penalty to the cost.
     """
 
     model: object
@@ -223,6 +228,7 @@ class NonlinearProblem(StepProblem):
     nx: int
     nu: int
     u_start: np.ndarray | None = None
+    state_limits: StateLimits | None = None
 
     n_blocks = 1
 
@@ -254,7 +260,7 @@ class NonlinearProblem(StepProblem):
             e = x - self.x_ref
             cost += np.einsum("pi,pi->p", e @ self.Q_f, e)
         cost = np.where(np.isfinite(cost), cost, np.inf)
-        return cost[None], X
+        return penalized(self.state_limits, cost[None], X)
 
     def to_full(self, Ub):
         return Ub[0]
