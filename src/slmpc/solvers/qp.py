@@ -424,10 +424,11 @@ class QPSolver(Solver):
         super().setup(ocp)
 
     def reset(self) -> None:
-        """Drop the OSQP workspace (the next solve sets it up again)."""
+        """Drop the OSQP workspaces (the next solve sets them up again)."""
         self._osqp = None
         self._osqp_key: tuple | None = None
         self._pattern = None
+        self._limited = None  # the state-limited QP's (slmpc.solvers.constrained)
 
     # ------------------------------------------------------------------------------------
     def backend_for(self, problem: LinearProblem) -> str:
@@ -463,8 +464,14 @@ class QPSolver(Solver):
             ``u (S, nu)``, ``cost`` (the predicted cost of ``u``), ``x_pred (H + 1, nx)``,
             ``blocks (J, S, nb)``; ``info`` holds ``backend``, ``residual`` (the dual
             residual: projected gradient, or OSQP's), ``block_iterations`` and ``block_costs``.
+            A problem with ``state_limits`` is solved by OSQP with rows on its predicted
+            states, whatever the backend (:mod:`slmpc.solvers.constrained`).
         """
         t0 = time.perf_counter()
+        if isinstance(problem, (LinearProblem, LTVProblem)) and problem.state_limits is not None:
+            from .constrained import solve_limited
+
+            return solve_limited(self, problem, warm, t0)
         if isinstance(problem, LTVProblem):
             return self._solve_ltv(problem, warm, t0)
         if not isinstance(problem, LinearProblem):
