@@ -61,7 +61,9 @@ Both streams give bit-identical results for any ``threads``. ``fastmath`` is off
 
 :class:`~slmpc.solvers.NonlinearProblem` (``linearization="none"``) is delegated to the
 NumPy reference (its rollout calls the model's Python dynamics, which cannot be
-compiled generically); the result then says ``info["delegated"] = True``.
+compiled generically); the result then says ``info["delegated"] = True``. So is a
+problem with joint limits (``state_limits``, :mod:`slmpc.problem.limits`): the
+reference adds their penalty to every candidate's cost, the kernels do not.
 """
 
 from __future__ import annotations
@@ -338,9 +340,10 @@ class CompiledGeneticSolver(GeneticSolver):
     def solve(self, problem, warm=None, budget: float | None = None, u_start=None) -> SolveResult:
         """Run the compiled GA on ``problem`` (see :meth:`~slmpc.solvers.ga.GeneticSolver.solve`).
 
-        A :class:`~slmpc.solvers.NonlinearProblem` is solved by the NumPy reference.
+        A :class:`~slmpc.solvers.NonlinearProblem`, or a problem with ``state_limits``,
+        is solved by the NumPy reference (``info["delegated"]``).
         """
-        if not isinstance(problem, LinearProblem):
+        if not isinstance(problem, LinearProblem) or problem.state_limits is not None:
             result = super().solve(problem, warm=warm, budget=budget, u_start=u_start)
             result.info["delegated"] = True
             return result
