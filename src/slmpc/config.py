@@ -12,7 +12,8 @@ A config has the tables
 - ``[controller]``: ``type = "mpc" | "pd"``; for ``mpc`` the :class:`slmpc.MPC`
   arguments (``linearization``, ``solver``, ``dt``, ``horizon``, ``segments``, ``Q``,
   ``R``, ``Q_f``, ``u_min``, ``u_max``, ``discretization``, ``integrator``,
-  ``fallback``) and a solver table (``[controller.ga]`` with ``population``,
+  ``fallback``; joint limits ``limits = "soft" | "hard"`` with ``q_min``, ``q_max``,
+  ``qd_max``, ``limit_weight``, the limits defaulting to the URDF's) and a solver table (``[controller.ga]`` with ``population``,
   ``generations``, ``parents``, ``mutation_rate``, ``mutation_scale``, ``seed``, ...);
   for ``pd`` ``kp``, ``kd`` (torque PD) or nothing with ``[inner_pd]`` (the inner loop
   alone), and ``dt``;

@@ -55,6 +55,7 @@ from ..errors import (ArgumentTypeError, NonFiniteStateError, ParameterError, So
                       unknown_option)
 from ..models.base import Model
 from ..problem import OCP, LinearProblem, shift_segments
+from ..problem.limits import violation
 from ..solvers import SolveResult, Status, solver_class, solver_options, solvers_for
 from .records import StepRecord
 
@@ -185,6 +186,21 @@ class MPC:
         constant disturbance or model error leaves no steady offset. ``step(y,
         x_goal)`` then takes the estimator's measurement ``y`` (``(ny,)``: the joint
         angles by default). ``None`` (default): ``step`` takes the full state.
+    q_min, q_max, qd_max : float or (n,) array, optional
+        Joint limits on the prediction, ``q_min <= q <= q_max``, ``|q'| <= qd_max``;
+        with ``limits`` ``"soft"`` or ``"hard"`` they default to the model's own (a
+        URDF's position and velocity limits). Each record says how far the measured
+        state and the prediction lay past them (:class:`StepRecord`).
+    limits : str
+        ``"none"`` (default), ``"soft"`` (an exact L1 penalty with slacks in the QP,
+        always feasible: a disturbance that pushes the arm past a limit never makes a
+        step infeasible) or ``"hard"`` (constraints; a step no plan can keep them in
+        falls back). The GAs add the penalty to each candidate's cost either way
+        (:mod:`slmpc.problem.limits`).
+    limit_weight : float, optional
+        The penalty weight ``rho`` (cost per unit of violation per step); exact when
+        it exceeds the hard constraints' largest multiplier; default
+        :data:`~slmpc.problem.limits.DEFAULT_LIMIT_WEIGHT`.
     **options
         Solver options, e.g. for the GA ``population``, ``generations``, ``parents``,
         ``elite``, ``elitism``, ``mutation_rate``, ``mutation_scale``, ``seed``.
@@ -216,11 +232,13 @@ class MPC:
                  u_min=None, u_max=None, discretization: str = "zoh", integrator: str = "rk4",
                  fallback: str = "hold", on_invalid_state: str = "raise", on_error: str = "fallback",
                  history: int | None = None, time_budget: float | None = None, estimator=None,
-                 coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False, **options):
+                 coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False,
+                 q_min=None, q_max=None, qd_max=None, limits: str = "none", limit_weight=None, **options):
         self.ocp = OCP.create(model, linearization=linearization, dt=dt, horizon=horizon, segments=segments,
                               Q=Q, R=R, Q_f=Q_f, u_min=u_min, u_max=u_max, discretization=discretization,
                               integrator=integrator, coupling_iterations=coupling_iterations,
-                              linearize_along=linearize_along)
+                              linearize_along=linearize_along, q_min=q_min, q_max=q_max, qd_max=qd_max,
+                              limits=limits, limit_weight=limit_weight)
         for label, value, choices in (("fallback", fallback, FALLBACKS),
                                       ("on_invalid_state", on_invalid_state, INVALID_STATE_POLICIES),
                                       ("on_error", on_error, ERROR_POLICIES)):
@@ -261,6 +279,7 @@ class MPC:
         self.split = bool(split)
         self._prepared = None
         self._logged: set[type] = set()
+        self._limit_bounds = self.ocp.state_bounds() if self.ocp.limits != "none" else None
         self.reset()
 
     # the description's fields, read through (the OCP is the one place they live)
@@ -376,12 +395,12 @@ class MPC:
             u = np.clip(result.u0, self.ocp.u_min, self.ocp.u_max)
             if result.success and np.isfinite(u).all():
                 self.last_result = result
-                return self._finish(u, result, result.status, result.message, t0, t1)
+                return self._finish(u, result, result.status, result.message, t0, t1, x)
             failure = (f"solver {self.solver_name!r} status {str(result.status)!r}: {result.message}"
                        if not result.success else f"solver {self.solver_name!r} returned a non-finite input")
         self.last_result = None
         u, used = self._fallback(x, x_goal)
-        return self._finish(u, result, status, f"{failure}; {used}", t0, t1)
+        return self._finish(u, result, status, f"{failure}; {used}", t0, t1, x)
 
     # -- the real-time-iteration split ------------------------------------------------------
     def prepare(self, x_goal) -> bool:
@@ -391,13 +410,13 @@ class MPC:
         (with the command just returned), and condenses the QP, keeping how its gradient
         depends on the start state; :meth:`~slmpc.controllers.mpc.MPC.feedback` then only updates that gradient
         with the measured state and solves. Returns whether a step was prepared: the
-        exact QP on time-invariant blocks without an estimator, with ``split=True``
+        exact QP on time-invariant blocks without an estimator or joint limits, with ``split=True``
         (otherwise :meth:`~slmpc.controllers.mpc.MPC.feedback` runs :meth:`~slmpc.controllers.mpc.MPC.step`).
         """
         x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
         self._prepared = None
         if not self.split or self.estimator is not None or self.solver_name != "qp" or self.last_result is None \
-                or self.last_result.x_pred is None or self.ocp.coupling_iterations:
+                or self.last_result.x_pred is None or self.ocp.coupling_iterations or self.ocp.limits != "none":
             return False
         from ..solvers.qp import prepare_feedback
 
@@ -440,7 +459,7 @@ class MPC:
         if not np.isfinite(u).all():
             return self.step(x, x_goal)
         self.last_result = result
-        return self._finish(u, result, result.status, result.message + " (prepared)", t0, t0)
+        return self._finish(u, result, result.status, result.message + " (prepared)", t0, t0, x)
 
     def _estimate(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(x, d)``: the measured state and no disturbance, or the estimator's."""
@@ -482,7 +501,7 @@ class MPC:
             logger.error("MPC.step: %s; returning the %r fallback input (further %s are not logged)",
                          failure, self.fallback, type(exc).__name__, exc_info=True)
 
-    def _finish(self, u, result, status: Status, message: str, t0: float, t1: float) -> np.ndarray:
+    def _finish(self, u, result, status: Status, message: str, t0: float, t1: float, x=None) -> np.ndarray:
         t2 = time.perf_counter()
         elapsed = t2 - t0
         self.overruns += elapsed > self.ocp.dt
@@ -504,11 +523,25 @@ class MPC:
             iterations=result.iterations if result is not None else 0,
             evaluations=result.evaluations if result is not None else 0,
             disturbance=None if self.estimate is None else self.estimate.d.copy(),
+            **self._violations(x, result),
         ))
         self.steps += 1
         if self.history is not None and len(self.records) >= 2 * self.history:
             del self.records[: len(self.records) - self.history]
         return u
+
+    def _violations(self, x, result) -> dict:
+        """The record's limit violations: of the state the step started from (``x``, the
+        estimate with an estimator) and the largest over the plan's prediction."""
+        if self._limit_bounds is None:
+            return {}
+        lo, hi = self._limit_bounds
+        out = {}
+        if x is not None and np.shape(x) == lo.shape:
+            out["limit_violation"] = violation(np.asarray(x, dtype=float), lo, hi)
+        if result is not None and result.success and result.x_pred is not None:
+            out["predicted_limit_violation"] = violation(result.x_pred[1:], lo, hi).max(axis=0)
+        return out
 
     def _estimator(self, estimator):
         """The estimator: ``None``, ``"kalman"`` (defaults for this model and ``dt``) or

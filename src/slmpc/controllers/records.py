@@ -36,6 +36,13 @@ class StepRecord:
     iterations, evaluations : int
     disturbance : (nd,) array or None
         The estimated joint disturbance the step predicted with (offset-free MPC).
+    limit_violation : (nx,) array or None
+        With joint limits (``MPC(limits=...)``): how far the state the step started from
+        (the measured state, or the estimate with an estimator) lay past each state's
+        limit, ``max(0, lo - x, x - hi)`` (0 inside, and on states without a limit).
+    predicted_limit_violation : (nx,) array or None
+        The same, the largest over the applied plan's prediction ``x_1 ... x_H`` (None
+        when no plan was applied: a fallback).
     """
 
     step: int
@@ -49,3 +56,5 @@ class StepRecord:
     iterations: int = 0
     evaluations: int = 0
     disturbance: np.ndarray | None = None
+    limit_violation: np.ndarray | None = None
+    predicted_limit_violation: np.ndarray | None = None

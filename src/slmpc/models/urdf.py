@@ -12,7 +12,8 @@ the Taylor linearization by ``computeABADerivatives``. Viscous friction ``F_v`` 
 URDF's ``<dynamics damping>`` (Pinocchio's ``model.damping``; its algorithms do not
 apply it, so it is added here), effort limits are the input bounds and position
 limits are exposed as ``UrdfArm.q_min``, ``UrdfArm.q_max`` (the natural
-command bounds of an inner PD).
+command bounds of an inner PD) and velocity limits as ``UrdfArm.qd_max`` (with the
+position limits, the MPC's default joint limits).
 
 Joints that are not controlled are *locked* (``pin.buildReducedModel``) at a fixed
 value: one arm of a two-arm robot, or an arm without its gripper fingers.
@@ -146,6 +147,10 @@ class UrdfArm(RigidArm):
         Rotor inertia added to the diagonal of ``D`` (Pinocchio's ``model.armature``).
     q_min, q_max : (n,) arrays
         Position limits (``-inf``/``inf`` where the URDF gives none).
+    qd_max : (n,) array
+        Velocity limits ``|q'| <= qd_max`` (``inf`` where the URDF gives none or 0);
+        with the position limits, the MPC's state limits by default
+        (``MPC(limits="soft")``, :mod:`slmpc.problem.limits`).
     gravity_vector : (3,) array
         Gravity in the world frame [m/s^2].
     pin_model
@@ -201,6 +206,8 @@ class UrdfArm(RigidArm):
         hi = np.array(pin_model.upperPositionLimit, dtype=float)
         self.q_min = np.where(lo > -_NO_LIMIT, lo, -np.inf)
         self.q_max = np.where(hi < _NO_LIMIT, hi, np.inf)
+        speed = np.array(pin_model.velocityLimit, dtype=float)
+        self.qd_max = np.where((speed > 0) & (speed < _NO_LIMIT), speed, np.inf)
         self.armature = np.array(pin_model.armature, dtype=float)
         self.gravity_vector = np.array(pin_model.gravity.linear, dtype=float)
         self._Fv = np.diag(self.friction)
