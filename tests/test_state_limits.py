@@ -364,3 +364,17 @@ def test_state_limits_violation_and_penalty_by_hand():
     assert np.array_equal(limits.violation(X)[:, 0], [[4.0, 7.0], [0.5, 0.0], [0.25, 0.5]])
     assert limits.penalty(X)[0] == 3.0 * (0.5 + 0.25 + 0.5)  # x_0 is measured: not penalized
     assert np.isinf(limits.penalty(np.full((3, 1, 2), np.nan))[0])
+
+
+@pytest.mark.parametrize("limits", ["soft", "hard"])
+@pytest.mark.parametrize("linearization", ["fixed_state", "coupled_torque"])
+def test_compiled_interior_point_is_the_numpy_reference(linearization, limits):
+    # two implementations of one method: the same iterations, the same solution
+    # feasible and infeasible problems alike
+    for x0, goal in [*CASES, (np.array([0.7, 0.0, 3.0, 0.0]), ARM.goal_state([0.5, 0.0]))]:
+        _, problem = step_problem(linearization, "start", x0, goal, limits=limits)
+        compiled, reference = QPSolver(jit=True).solve(problem), QPSolver(jit=False).solve(problem)
+        assert compiled.status is reference.status
+        assert compiled.info["block_iterations"].tolist() == reference.info["block_iterations"].tolist()
+        assert np.allclose(compiled.u, reference.u, rtol=1e-6, atol=1e-6)  # ill-conditioned late Newton steps
+        assert compiled.info["jit"] and not reference.info["jit"]

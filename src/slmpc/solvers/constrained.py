@@ -16,18 +16,23 @@ step ``k = 1 ... H`` (``x_0`` is measured), ``G_k,i z >= lo_i - f_k,i`` and
   <slmpc.problem.limits.StateLimits.penalty>` (the GA's). Always feasible.
 
 Method: Mehrotra's predictor-corrector primal-dual interior point (Nocedal & Wright,
-*Numerical Optimization*, 2nd ed., algorithm 16.4 for QPs), batched over the blocks
+*Numerical Optimization*, 2nd ed., section 16.6), batched over the blocks
 (under Coupled Torque each block's limits are its own joint's: the blocks stay
 independent). The slacks and their multipliers are eliminated from each Newton system,
 which is the ``n x n`` matrix ``P + C' E^-1 C`` (``E`` diagonal), so a slack costs one
 row, never a variable; each block's objective is scaled to ``max|P| = 1`` and each row to
 unit norm (its slack's cost scaled with it, which keeps the penalty). It stops when the
 dual residual, the primal residual and the complementarity gap of every block are below
-``eps_abs + eps_rel`` times their scale, usually in 10 to 30 iterations, with the exact
-multipliers. A hard problem whose iterations do not converge is checked by a phase-1
-solve (the least total violation, the same method with every state row soft): when
-that is positive, no plan keeps the limits and the status is ``"infeasible"`` (the
-controller falls back); otherwise ``"max_iterations"``.
+``eps`` times their scale (the solver's batched-backend tolerance, at least
+:data:`IPM_MIN_EPS`), usually in 10 to 30 iterations, with the exact multipliers. The
+compiled kernel (:mod:`slmpc.solvers._ipm_kernels`, ``QPSolver(jit=None)``, the default)
+runs the blocks one after the other and skips each row's zero tail; :func:`interior_point`
+is its NumPy reference (``jit=False``).
+
+A hard problem whose iterations do not converge is checked by a phase-1 solve (the least
+total violation, the same method with every state row soft): when that is positive, no
+plan keeps the limits and the status is ``"infeasible"`` (the controller falls back);
+otherwise ``"max_iterations"``.
 
 Why not OSQP: on these condensed problems with active state limits ADMM needed 3,000 to
 12,000 iterations at ``eps = 1e-7`` (more than 50,000 for soft limits under Coupled
@@ -42,6 +47,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -98,6 +104,9 @@ class LimitRows:
         scaled one divided by it).
     state : (J, m) bool array
         Rows of state limits (the rest: input bounds and placeholders).
+    width : (J, m) int array
+        Each row's columns up to its last non-zero (a state row of step ``k`` is zero in
+        the segments that start at or after ``k``; the compiled kernel skips them).
     """
 
     C: np.ndarray
@@ -105,6 +114,7 @@ class LimitRows:
     soft: np.ndarray
     norm: np.ndarray
     state: np.ndarray
+    width: np.ndarray
 
 
 def limit_rows(cq: CondensedQP, limits: StateLimits, pad: np.ndarray) -> LimitRows:
@@ -149,7 +159,9 @@ def limit_rows(cq: CondensedQP, limits: StateLimits, pad: np.ndarray) -> LimitRo
     norm = np.linalg.norm(C, axis=2)
     norm = np.where(norm > 0.0, norm, 1.0)
     soft = state & real & (not limits.hard)
-    return LimitRows(C / norm[..., None], d / norm, soft, norm, state & real)
+    nonzero = C != 0.0
+    width = np.where(nonzero.any(axis=2), n - np.argmax(nonzero[..., ::-1], axis=2), 0)
+    return LimitRows(C / norm[..., None], d / norm, soft, norm, state & real, width.astype(np.int64))
 
 
 @dataclass
@@ -190,7 +202,8 @@ def interior_point(P, q, C, d, soft, cost, z0, eps: float = 1e-9, max_iter: int 
     J, m, n = C.shape
     sf = soft.astype(float)
     z = np.array(z0, dtype=float)
-    Cz = np.einsum("jmn,jn->jm", C, z)
+    CT = C.transpose(0, 2, 1)
+    Cz = (C @ z[..., None])[..., 0]
     s = np.where(soft, np.maximum(d - Cz, 0.0) + 1.0, 0.0)
     w = np.maximum(Cz + s - d, 1.0)
     y = np.where(soft, np.minimum(1.0, 0.5 * cost), 1.0)
@@ -203,10 +216,10 @@ def interior_point(P, q, C, d, soft, cost, z0, eps: float = 1e-9, max_iter: int 
     dmax = 1.0 + np.abs(d).max(axis=1)
     cmax = 1.0 + np.where(soft, cost, 0.0).max(axis=1)
     eye = np.eye(n)
-    for _ in range(max_iter):
-        Pz = np.einsum("jnk,jk->jn", P, z)
-        r_d = Pz + q - np.einsum("jmn,jm->jn", C, y)
-        r_p = np.einsum("jmn,jn->jm", C, z) + s - d - w
+    for it in range(max_iter + 1):
+        Pz = (P @ z[..., None])[..., 0]
+        r_d = Pz + q - (CT @ y[..., None])[..., 0]
+        r_p = (C @ z[..., None])[..., 0] + s - d - w
         r_s = np.where(soft, cost - y - v, 0.0)
         gap = (y * w).sum(axis=1) + (sf * v * s).sum(axis=1)
         objective = 0.5 * np.einsum("jn,jn->j", z, Pz) + np.einsum("jn,jn->j", q, z) + (sf * cost * s).sum(axis=1)
@@ -215,17 +228,17 @@ def interior_point(P, q, C, d, soft, cost, z0, eps: float = 1e-9, max_iter: int 
                 & (gap <= eps * (1.0 + np.abs(objective))))
         converged |= active & done
         active &= ~done
-        if not active.any():
+        if not active.any() or it == max_iter:
             break
         iterations[active] += 1
         mu = gap / pairs
         E_inv = 1.0 / (w / y + sf * s / v)
-        K = P + np.einsum("jmn,jm,jmk->jnk", C, E_inv, C) + 1e-13 * eye
+        K = P + (CT * E_inv[:, None, :]) @ C + 1e-13 * eye
 
         def direction(r_yw, r_vs):
             h = -r_p + sf * (r_vs + s * r_s) / v - r_yw / y
-            dz = np.linalg.solve(K, (-r_d + np.einsum("jmn,jm->jn", C, E_inv * h))[..., None])[..., 0]
-            dy = E_inv * (h - np.einsum("jmn,jn->jm", C, dz))
+            dz = np.linalg.solve(K, (-r_d + (CT @ (E_inv * h)[..., None])[..., 0])[..., None])[..., 0]
+            dy = E_inv * (h - (C @ dz[..., None])[..., 0])
             dw = -(r_yw + w * dy) / y
             dv = np.where(soft, r_s - dy, 0.0)
             ds = np.where(soft, -(r_vs + s * dv) / v, 0.0)
@@ -250,13 +263,36 @@ def interior_point(P, q, C, d, soft, cost, z0, eps: float = 1e-9, max_iter: int 
     return InteriorPointResult(z, y, s, iterations, converged)
 
 
-def least_violation(P, rows: LimitRows, z0, eps: float) -> np.ndarray:
+@lru_cache(maxsize=1)
+def _kernels():
+    """The compiled kernel (imported on first use: loading it takes a while)."""
+    from . import _ipm_kernels
+
+    return _ipm_kernels
+
+
+def run_interior_point(P, q, rows: LimitRows, soft, cost, z0, eps: float, max_iter: int = IPM_MAX_ITER,
+                       jit: bool = True) -> InteriorPointResult:
+    """:func:`interior_point` on ``rows``, compiled (``jit``, the default: the kernel of
+    :mod:`slmpc.solvers._ipm_kernels`, which skips each row's zero tail) or by the NumPy
+    reference."""
+    if not jit:
+        return interior_point(P, q, rows.C, rows.d, soft, cost, z0, eps, max_iter)
+    out = _kernels().interior_point_blocks(np.ascontiguousarray(P), np.ascontiguousarray(q),
+                                           np.ascontiguousarray(rows.C), np.ascontiguousarray(rows.d),
+                                           np.ascontiguousarray(soft), np.ascontiguousarray(cost, dtype=float),
+                                           rows.width, np.ascontiguousarray(z0, dtype=float), float(eps),
+                                           int(max_iter))
+    return InteriorPointResult(*out)
+
+
+def least_violation(P, rows: LimitRows, z0, eps: float, jit: bool = True) -> np.ndarray:
     """``(J,)``: the least total violation of the state rows over plans inside the input
     bounds (phase 1 of a hard problem; ``P`` only regularizes, scaled far down)."""
     J, m, n = rows.C.shape
     cost = np.where(rows.state, rows.norm, 0.0)  # a slack in unit rows times the norm: the violation
     tiny = 1e-8 * P / np.maximum(np.abs(P).max(axis=(1, 2)), 1e-300)[:, None, None]
-    run = interior_point(tiny, np.zeros((J, n)), rows.C, rows.d, rows.state, cost, z0, eps)
+    run = run_interior_point(tiny, np.zeros((J, n)), rows, rows.state, cost, z0, eps, jit=jit)
     return (cost * run.s).sum(axis=1)
 
 
@@ -277,7 +313,7 @@ def solve_limited(solver, problem, warm, t0: float) -> SolveResult:
     J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
     z0, _ = solver._start_point(problem, warm)
     cq = condensed_with_states(problem)
-    info: dict = {"backend": "interior_point", "jit": False, "limits": "hard" if limits.hard else "soft"}
+    info: dict = {"backend": "interior_point", "limits": "hard" if limits.hard else "soft"}
     z0 = np.clip(z0, cq.lo, cq.hi)
     if not all(np.all(np.isfinite(a)) for a in (cq.P, cq.q, cq.G, cq.x_free)):
         return solver._failed(problem, z0, "solver_failed", "the condensed QP holds non-finite values", t0, info)
@@ -289,8 +325,10 @@ def solve_limited(solver, problem, warm, t0: float) -> SolveResult:
     scale = 1.0 / np.maximum(np.abs(cq.P).max(axis=(1, 2)), 1e-300)
     eps = max(IPM_MIN_EPS, solver.tolerances("batched")[1], solver.tolerances("batched")[0])
     cost = limits.weight * rows.norm * scale[:, None]
-    run = interior_point(cq.P * scale[:, None, None], cq.q * scale[:, None], rows.C, rows.d, rows.soft, cost, z0,
-                         eps, min(solver.max_iter, IPM_MAX_ITER))
+    jit = solver._use_jit()
+    info["jit"] = jit
+    run = run_interior_point(cq.P * scale[:, None, None], cq.q * scale[:, None], rows, rows.soft, cost, z0, eps,
+                             min(solver.max_iter, IPM_MAX_ITER), jit)
     multiplier = np.where(rows.state, run.y / (rows.norm * scale[:, None]), 0.0)
     iterations = int(run.iterations.max())
     info.update(block_iterations=run.iterations, limit_multiplier=float(multiplier.max(initial=0.0)))
@@ -301,7 +339,7 @@ def solve_limited(solver, problem, warm, t0: float) -> SolveResult:
         bad = np.flatnonzero(~run.converged)
         status = Status.MAX_ITERATIONS
         if limits.hard:
-            violation = least_violation(cq.P, rows, z0, eps)
+            violation = least_violation(cq.P, rows, z0, eps, jit)
             info["least_violation"] = violation
             if np.any(violation[bad] > INFEASIBLE_VIOLATION):
                 status = Status.INFEASIBLE
@@ -323,4 +361,4 @@ def solve_limited(solver, problem, warm, t0: float) -> SolveResult:
 
 
 __all__ = ["IPM_MAX_ITER", "InteriorPointResult", "LimitRows", "condensed_with_states", "interior_point",
-           "least_violation", "limit_rows", "solve_limited"]
+           "least_violation", "limit_rows", "run_interior_point", "solve_limited"]
