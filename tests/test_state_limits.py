@@ -235,8 +235,9 @@ def test_hard_limits_fall_back_where_soft_ones_solve():
     # leave no plan, and the controller falls back; soft ones keep solving
     mpc, _ = closed_loop("coupled_torque", "hard", duration=1.0)
     failed = [r for r in mpc.records if not r.success]
-    assert failed and all(r.status is Status.FALLBACK and "infeasible" in r.message for r in failed)
-    assert all(r.predicted_limit_violation is None for r in failed)
+    assert failed and all(r.status is Status.FALLBACK and r.predicted_limit_violation is None for r in failed)
+    assert "status 'infeasible'" in failed[0].message and "no plan keeps the limits" in failed[0].message
+    assert failed[0].limit_violation[0] > 0.0  # past the limit when it failed
 
 
 # ----------------------------------------------------------------------------------------

@@ -24,10 +24,14 @@ whenever the hard one is feasible) when ``rho`` exceeds the largest Lagrange mul
 of the hard constraints (Nocedal & Wright, *Numerical Optimization*, 2nd ed., section 17.2):
 the cost a unit relaxation of one bound at one step would save. The constrained QP
 reports that multiplier each step (``SolveResult.info["limit_multiplier"]``; in the soft
-problem it is capped at ``rho``, reaching it means the penalty is not exact there). For
-the arms here, with weights of order 1 to 100 on radians, it is of order 1 to 1e3;
-:data:`DEFAULT_LIMIT_WEIGHT` (1e5) leaves a wide margin. A much larger ``rho`` changes
-no solution but scales the slack's cost far above the quadratic's, which slows OSQP.
+problem it is capped at ``rho``: reaching it means no plan keeps the limits, and the plan
+crosses them as little as the penalty's trade with the cost allows). It grows as a
+problem nears infeasibility (a joint braking at its torque limit to stop at a position
+limit): with ``Q = 100`` on the angles it reached about 2e4 on the two-link arm and 3e3
+on the 7-joint chain (``benchmarks/bench_limits.py``), against 1e2 to 1e3 with room to
+spare. :data:`DEFAULT_LIMIT_WEIGHT` (1e5) keeps a margin of five over the largest seen;
+scale it with ``Q``. A larger ``rho`` changes no solution where the hard problem is
+feasible, and costs the interior point a few iterations.
 """
 
 from __future__ import annotations

@@ -3,10 +3,13 @@
 :func:`interior_point_blocks` runs, block after block, the method of
 :func:`slmpc.solvers.constrained.interior_point` (its NumPy reference, vectorized over the
 blocks) with scalar loops. It uses the rows' structure: a state row of step ``k`` is
-zero in the columns of the segments that start at or after ``k`` (and an input row
-outside its input), so each row is stored with its ``width``, the columns up to its last
-non-zero, and ``C' E^-1 C`` costs about a third of the dense product. The Newton matrix is
-factored once per iteration (Cholesky) for the predictor and the corrector.
+zero in the columns of the segments that start at or after ``k``, so each row is stored
+with its ``width``, the columns up to its last non-zero. The Newton matrix
+``P + C' E^-1 C`` is built from the rows grouped by width, one matrix product (BLAS) per
+group on its leading columns, about a third of the dense product's work; rows with one
+non-zero (the input bounds) only touch the diagonal. The predictor and the corrector
+solve with it by LU (LAPACK), as the reference does: late iterations make it nearly
+singular, where a Cholesky factorization can fail on rounding.
 
 This module imports Numba at import time; :mod:`slmpc.solvers.constrained` imports it
 on first use.
@@ -19,39 +22,6 @@ from numba import njit
 
 #: fraction of the step to the boundary (as the NumPy reference's)
 TO_BOUNDARY = 0.995
-
-
-@njit(cache=True)
-def _cholesky(K, L) -> bool:
-    """``L L' = K`` (lower triangle of ``L``); False when ``K`` is not positive definite."""
-    n = K.shape[0]
-    for a in range(n):
-        for b in range(a + 1):
-            acc = K[a, b]
-            for c in range(b):
-                acc -= L[a, c] * L[b, c]
-            if a == b:
-                if not acc > 0.0:
-                    return False
-                L[a, a] = np.sqrt(acc)
-            else:
-                L[a, b] = acc / L[b, b]
-    return True
-
-
-@njit(cache=True)
-def _cholesky_solve(L, rhs, out):
-    n = rhs.shape[0]
-    for a in range(n):
-        acc = rhs[a]
-        for c in range(a):
-            acc -= L[a, c] * out[c]
-        out[a] = acc / L[a, a]
-    for a in range(n - 1, -1, -1):
-        acc = out[a]
-        for c in range(a + 1, n):
-            acc -= L[c, a] * out[c]
-        out[a] = acc / L[a, a]
 
 
 @njit(cache=True)
@@ -76,8 +46,9 @@ def _rows_transposed_times(C, width, y, out):
 
 
 @njit(cache=True)
-def _direction(C, width, soft, L, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz, Cdz, dy, dw, ds, dv):
-    """The Newton direction for the complementarity right-hand sides ``r_yw``, ``r_vs``."""
+def _direction(C, width, soft, K, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz, Cdz, dy, dw, ds, dv):
+    """The Newton direction for the complementarity right-hand sides ``r_yw``, ``r_vs``;
+    False (and no direction) when the right-hand side is not finite."""
     m = C.shape[0]
     for r in range(m):
         hr = -r_p[r] - r_yw[r] / y[r]
@@ -88,7 +59,9 @@ def _direction(C, width, soft, L, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, 
     _rows_transposed_times(C, width, tmp, rhs)
     for a in range(rhs.shape[0]):
         rhs[a] -= r_d[a]
-    _cholesky_solve(L, rhs, dz)
+    if not np.all(np.isfinite(rhs)):
+        return False
+    dz[:] = np.linalg.solve(K, rhs)
     _rows_times(C, width, dz, Cdz)
     for r in range(m):
         dy[r] = E_inv[r] * (h[r] - Cdz[r])
@@ -99,6 +72,7 @@ def _direction(C, width, soft, L, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, 
         else:
             dv[r] = 0.0
             ds[r] = 0.0
+    return True
 
 
 @njit(cache=True)
@@ -119,6 +93,52 @@ def _longest(soft, w, dw, y, dy, s, ds, v, dv) -> float:
 
 
 @njit(cache=True)
+def _row_groups(C, width):
+    """The rows ordered for :func:`_newton_matrix`: ``(single, col, groups, order)`` with
+    ``single`` the rows of one non-zero (in column ``col``), ``order`` the others sorted by
+    width and ``groups (g, 3)`` their runs ``(start, stop, width)`` in ``order``."""
+    m = C.shape[0]
+    nonzeros = np.zeros(m, dtype=np.int64)
+    col = np.zeros(m, dtype=np.int64)
+    for r in range(m):
+        for c in range(width[r]):
+            if C[r, c] != 0.0:
+                nonzeros[r] += 1
+                col[r] = c
+    single = np.flatnonzero(nonzeros == 1)
+    multi = np.flatnonzero(nonzeros > 1)
+    order = multi[np.argsort(width[multi], kind="mergesort")]
+    groups = np.zeros((order.shape[0], 3), dtype=np.int64)
+    g = 0
+    for i in range(order.shape[0]):
+        if i == 0 or width[order[i]] != width[order[i - 1]]:
+            groups[g, 0] = i
+            groups[g, 2] = width[order[i]]
+            g += 1
+        groups[g - 1, 1] = i + 1
+    return single, col[single], groups[:g], order
+
+
+@njit(cache=True)
+def _newton_matrix(P, C, E_inv, single, col, groups, order, K):
+    """``K = P + C' diag(E_inv) C`` (full), by width groups (see the module docstring)."""
+    K[:, :] = P
+    for i in range(single.shape[0]):
+        r = single[i]
+        c = col[i]
+        K[c, c] += E_inv[r] * C[r, c] * C[r, c]
+    for g in range(groups.shape[0]):
+        start, stop, W = groups[g, 0], groups[g, 1], groups[g, 2]
+        rows = np.empty((stop - start, W))
+        for i in range(start, stop):
+            r = order[i]
+            root = np.sqrt(E_inv[r])
+            for c in range(W):
+                rows[i - start, c] = root * C[r, c]
+        K[:W, :W] += np.dot(rows.T, rows)
+
+
+@njit(cache=True)
 def _interior_point_one(P, q, C, d, soft, cost, width, z, y, s, eps, max_iter):
     """One block, in place on ``z (n,)``, ``y (m,)``, ``s (m,)``; ``(iterations, converged)``."""
     m, n = C.shape
@@ -131,7 +151,8 @@ def _interior_point_one(P, q, C, d, soft, cost, width, z, y, s, eps, max_iter):
     ds_a, dv_a = more[0], more[1]
     cols = np.empty((5, n))
     Pz, r_d, rhs, dz, dz_a = cols[0], cols[1], cols[2], cols[3], cols[4]
-    K, L = np.empty((n, n)), np.zeros((n, n))
+    K = np.empty((n, n))
+    single, col, groups, order = _row_groups(C, width)
     _rows_times(C, width, z, Cz)
     pairs = m
     qmax, dmax, cmax = 0.0, 1.0, 1.0
@@ -183,27 +204,20 @@ def _interior_point_one(P, q, C, d, soft, cost, width, z, y, s, eps, max_iter):
             return iterations, False
         iterations += 1
         mu = gap / pairs
-        # the Newton matrix P + C' E^-1 C, lower triangle over each row's width
-        for a in range(n):
-            for b in range(a + 1):
-                K[a, b] = P[a, b]
-            K[a, a] += 1e-13
         for r in range(m):
-            e = 1.0 / (w[r] / y[r] + (s[r] / v[r] if soft[r] else 0.0))
-            E_inv[r] = e
-            for a in range(width[r]):
-                ca = e * C[r, a]
-                if ca != 0.0:
-                    for b in range(a + 1):
-                        K[a, b] += ca * C[r, b]
-        if not _cholesky(K, L):
+            E_inv[r] = 1.0 / (w[r] / y[r] + (s[r] / v[r] if soft[r] else 0.0))
+        _newton_matrix(P, C, E_inv, single, col, groups, order, K)
+        for a in range(n):
+            K[a, a] += 1e-13
+        if not np.all(np.isfinite(K)):
             return iterations, False
         # predictor
         for r in range(m):
             r_yw[r] = y[r] * w[r]
             r_vs[r] = v[r] * s[r] if soft[r] else 0.0
-        _direction(C, width, soft, L, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz_a, Cdz, dy_a,
-                   dw_a, ds_a, dv_a)
+        if not _direction(C, width, soft, K, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz_a, Cdz,
+                          dy_a, dw_a, ds_a, dv_a):
+            return iterations, False
         a_aff = min(1.0, _longest(soft, w, dw_a, y, dy_a, s, ds_a, v, dv_a))
         mu_aff = 0.0
         for r in range(m):
@@ -216,8 +230,9 @@ def _interior_point_one(P, q, C, d, soft, cost, width, z, y, s, eps, max_iter):
         for r in range(m):
             r_yw[r] = y[r] * w[r] + dw_a[r] * dy_a[r] - sigma * mu
             r_vs[r] = v[r] * s[r] + ds_a[r] * dv_a[r] - sigma * mu if soft[r] else 0.0
-        _direction(C, width, soft, L, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz, Cdz, dy, dw,
-                   ds, dv)
+        if not _direction(C, width, soft, K, r_d, r_p, r_s, r_yw, r_vs, y, w, s, v, E_inv, h, tmp, rhs, dz, Cdz, dy,
+                          dw, ds, dv):
+            return iterations, False
         alpha = min(1.0, TO_BOUNDARY * _longest(soft, w, dw, y, dy, s, ds, v, dv))
         for a in range(n):
             z[a] += alpha * dz[a]
