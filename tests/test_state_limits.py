@@ -379,3 +379,23 @@ def test_compiled_interior_point_is_the_numpy_reference(linearization, limits):
         assert compiled.info["block_iterations"].tolist() == reference.info["block_iterations"].tolist()
         assert np.allclose(compiled.u, reference.u, rtol=1e-6, atol=1e-6)  # ill-conditioned late Newton steps
         assert compiled.info["jit"] and not reference.info["jit"]
+
+
+def test_padded_blocks_keep_their_limits_apart():
+    # blocks of unequal size (padded states and inputs), limits on a model without joints:
+    # q_min, q_max bound every state; the block QPs are still scipy's solution
+    from slmpc.models import JointBlock
+
+    A = np.array([[0.0, 1.0, 0.2], [-1.0, -0.3, 0.0], [0.1, 0.0, -0.5]])
+    B = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.2], [0.0, 1.0, 0.5]])
+    partition = (JointBlock("a", (0, 1), (0,)), JointBlock("b", (2,), (1, 2)))
+    model = slmpc.robots.from_factorized(lambda x: A, lambda x: B, 3, 3, partition=partition, u_min=-2.0, u_max=2.0)
+    ocp = OCP.create(model, linearization="coupled_torque", limits="hard", horizon=12, segments=3, dt=0.1,
+                     q_min=[-np.inf, -0.5, -0.2], q_max=[0.3, 0.5, 0.2], R=0.05)
+    problem = ocp.transcribe(ocp.create_data(), np.array([0.1, 0.4, 0.0]), np.array([1.0, 0.0, -1.0]))
+    assert problem.state_limits.lo.shape == (2, 2) and np.isneginf(problem.state_limits.lo[1, 1])  # padding
+    result = QPSolver().solve(problem)
+    assert result.status is Status.SOLVED, result.message
+    reference = scipy_solution(problem, ocp)
+    assert np.abs(result.blocks.ravel() - reference).max() <= 1e-5 * (1.0 + np.abs(reference).max())
+    assert result.info["limit_multiplier"] > 0.0
