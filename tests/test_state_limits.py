@@ -399,3 +399,20 @@ def test_padded_blocks_keep_their_limits_apart():
     reference = scipy_solution(problem, ocp)
     assert np.abs(result.blocks.ravel() - reference).max() <= 1e-5 * (1.0 + np.abs(reference).max())
     assert result.info["limit_multiplier"] > 0.0
+
+
+@pytest.mark.parametrize("linearization", ["fixed_state", "coupled_torque"])
+def test_limits_with_a_reference_path(linearization):
+    # tracking: a reference that runs past the limits; the limited QP is still scipy's
+    # solution of the path's cost (the rows do not depend on the reference)
+    x0, goal = CASES[0]
+    ocp, problem = step_problem(linearization, "start", x0, goal)
+    H, index = problem.horizon, problem.index
+    x_path = index.gather_state(np.linspace(x0, goal, H + 1)).transpose(1, 0, 2).copy()
+    u_path = np.repeat(problem.u_ref[:, None, :], H, axis=1)
+    problem = dataclasses.replace(problem, x_path=x_path, u_path=u_path, x_ref=x_path[:, -1], u_ref=u_path[:, -1])
+    result = QPSolver().solve(problem)
+    assert result.status is Status.SOLVED, result.message
+    reference = scipy_solution(problem, ocp)
+    assert np.abs(result.blocks.ravel() - reference).max() <= 1e-5 * (1.0 + np.abs(reference).max())
+    assert result.cost == pytest.approx(problem.predict(result.blocks)[0], rel=1e-10)

@@ -67,8 +67,10 @@ class InnerPD(Model):
                     f"gravity_compensation arm has {gravity_compensation.n} joints, expected {arm.n}"
                 )
             self._g_hat = gravity_compensation.gravity
+            self._g_hat_arm = gravity_compensation
         elif isinstance(gravity_compensation, bool):
             self._g_hat = arm.gravity if gravity_compensation else (lambda q: np.zeros_like(np.asarray(q, dtype=float)))
+            self._g_hat_arm = arm if gravity_compensation else None
         else:
             raise ArgumentTypeError(
                 f"gravity_compensation must be a bool or a RigidArm, got {type(gravity_compensation).__name__}"
@@ -111,6 +113,25 @@ class InnerPD(Model):
     def dynamics(self, x, u, tau_ext=None):
         return self.arm.dynamics(x, self.torque(x, u), tau_ext)
 
+    def jacobian(self, x, u, eps: float = 1e-6):
+        """``(df/dx, df/du)`` by the chain rule through the PD torque,
+        ``tau = K_p (u - q) - K_d q' + g_hat(q)``, on the arm's Jacobian: analytic
+        where the arm's is and the torque is inside its bounds, central differences of
+        the whole dynamics otherwise (a clipped torque, an arm without derivatives)."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if type(self.arm).jacobian is Model.jacobian:
+            return Model.jacobian(self, x, u, eps)
+        n = self.n
+        q = x[:n]
+        tau = self.kp * (u - q) - self.kd * x[n:] + self._g_hat(q)
+        if self._clip and np.any((tau <= self.arm.u_min) | (tau >= self.arm.u_max)):
+            return Model.jacobian(self, x, u, eps)
+        Jx_arm, Ju_arm = self.arm.jacobian(x, tau)
+        dtau_dx = np.hstack([-np.diag(self.kp), -np.diag(self.kd)])
+        if self._g_hat_arm is not None:
+            dtau_dx[:, :n] += self._g_hat_arm.gravity_jacobian(q)
+        return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
+
     def factorized(self, x):
         A0, B0, c0 = self.arm.factorized(x)
         K = np.hstack([np.diag(self.kp), np.diag(self.kd)])
@@ -123,6 +144,14 @@ class InnerPD(Model):
         """The command that holds ``q_goal``: ``q_goal + K_p^-1 (g - g_hat)(q_goal)``."""
         q = np.asarray(x_goal, dtype=float)[: self.n]
         return self.clip_input(q + (self.arm.gravity(q) - self._g_hat(q)) / self.kp)
+
+    def tracking_input(self, x_r, xdot_r):
+        """The command whose PD torque is the arm's inverse dynamics along the reference:
+        ``q + K_p^-1 (tau_id + K_d q' - g_hat(q))`` (clipped to the bounds)."""
+        x_r = np.asarray(x_r, dtype=float)
+        q, qd = x_r[: self.n], x_r[self.n :]
+        tau = self.arm.mass_matrix(q) @ np.asarray(xdot_r, dtype=float)[self.n :] + self.arm.bias(q, qd)
+        return self.clip_input(q + (tau + self.kd * qd - self._g_hat(q)) / self.kp)
 
     def joint_force_input(self, x) -> np.ndarray:
         """The arm's: a joint torque adds to the torque the PD applies."""

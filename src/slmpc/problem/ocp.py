@@ -27,7 +27,7 @@ import numpy as np
 
 from .._validate import bounds_pair, positive_float, positive_int, weight_matrix
 from ..discretization import DISCRETIZATIONS, DiscreteBlocks
-from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, unknown_option
+from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, ShapeError, unknown_option
 from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
 from ..linearization.blocks import BlockIndex, full_block, partition_blocks
@@ -40,6 +40,10 @@ STEP_MODELS = (*LINEARIZATIONS, "none")
 #: where the step's model is linearized
 LINEARIZE_ALONG = ("start", "trajectory")
 INTEGRATORS = ("rk4", "euler")
+#: where the terminal weight comes from
+TERMINALS = ("Q_f", "lqr")
+#: under terminal="lqr", the weight is made again when the goal's positions moved more than this [rad]
+LQR_REFRESH = 0.05
 
 
 def require_finite(stage: str, **arrays) -> None:
@@ -94,6 +98,14 @@ class OCP:
         Under Coupled Torque: cooperative iterations that lower the coupled
         (Fixed-State) cost after the frozen-coupling solve (:mod:`slmpc.solvers.cooperative`);
         0 (default) is the thesis's frozen coupling exactly.
+    terminal : str
+        ``"Q_f"`` (default): the terminal weight is ``Q_f``. ``"lqr"``: it is the
+        infinite-horizon cost-to-go of the model linearized at the goal (the solution
+        of the discrete algebraic Riccati equation with ``Q``, ``R`` and ``dt``; under
+        Coupled Torque each joint's block of it), the standard stabilizing terminal
+        cost: with it a short horizon holds an open-loop unstable arm (a torque-driven
+        chain above its joints) where ``Q_f = Q`` lets it drift off. Made once per goal
+        (again when the goal's positions move by more than 0.05 rad).
     q_min, q_max, qd_max : (n,) arrays
         Joint limits on the predicted states, ``q_min <= q <= q_max`` and
         ``|q'| <= qd_max`` (``+-inf``: no limit; all infinite with ``limits="none"``).
@@ -119,6 +131,7 @@ class OCP:
     integrator: str = "rk4"
     coupling_iterations: int = 0
     linearize_along: str = "start"
+    terminal: str = "Q_f"
     q_min: np.ndarray | None = None
     q_max: np.ndarray | None = None
     qd_max: np.ndarray | None = None
@@ -129,7 +142,8 @@ class OCP:
     def create(cls, model: Model, linearization: str = "coupled_torque", dt: float = 0.02, horizon: int = 25,
                segments: int = 5, Q=None, R=None, Q_f=None, u_min=None, u_max=None, discretization: str = "zoh",
                integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start",
-               q_min=None, q_max=None, qd_max=None, limits: str = "none", limit_weight=None) -> OCP:
+               terminal: str = "Q_f", q_min=None, q_max=None, qd_max=None, limits: str = "none",
+               limit_weight=None) -> OCP:
         """A validated OCP. ``Q`` (default identity), ``R`` (default ``1e-3 I``) and
         ``Q_f`` (default ``Q``) may be scalars, diagonals or full matrices; ``u_min``
         and ``u_max`` default to the model's bounds. With ``limits="soft"`` or
@@ -165,12 +179,14 @@ class OCP:
         if linearize_along == "trajectory" and linearization not in ("fixed_state", "taylor"):
             raise ParameterError(f"linearize_along='trajectory' linearizes Fixed State or Taylor along the last "
                                  f"prediction; linearization is {linearization!r}")
+        if not isinstance(terminal, str) or terminal not in TERMINALS:
+            raise unknown_option("terminal", terminal, TERMINALS)
         q_lo, q_hi, qd_hi, limits, limit_weight = joint_limits(model, q_min, q_max, qd_max, limits, limit_weight)
         if limits != "none" and coupling_iterations:
             raise ParameterError(f"coupling_iterations ({coupling_iterations}) iterate a box-constrained coupled "
                                  f"QP, which has no state limits; with limits={limits!r} use coupling_iterations=0")
         return cls(model, dt, horizon, segments, _frozen(Q), _frozen(R), _frozen(Q_f), _frozen(lo), _frozen(hi),
-                   linearization, discretization, integrator, coupling_iterations, linearize_along,
+                   linearization, discretization, integrator, coupling_iterations, linearize_along, terminal,
                    _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight)
 
     @classmethod
@@ -229,6 +245,37 @@ class OCP:
             data.goal_key, data.u_goal = key, u
         return data.u_goal
 
+    def terminal_weight(self, data: OCPData, x_goal: np.ndarray, u_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q_f (nx, nx), Q_f by blocks (J, ns, ns))``: the given terminal weight, or
+        under ``terminal="lqr"`` the Riccati cost-to-go at the goal (cached per goal;
+        where the linearization there is not stabilizable, ``Q_f``)."""
+        if self.terminal == "Q_f":
+            return self.Q_f, data.Q_f
+        cached = data.terminal_cache
+        pos = self.model.position_indices
+        if cached is None or np.abs(cached[0][pos] - np.asarray(x_goal)[pos]).max() > LQR_REFRESH:
+            full = self._lqr(np.asarray(x_goal, dtype=float), np.asarray(u_goal, dtype=float))
+            blocks = data.index.gather_matrix(full, "x", "x")
+            for arr in (full, blocks):
+                arr.flags.writeable = False
+            cached = data.terminal_cache = (np.array(x_goal, dtype=float), full, blocks)
+        return cached[1], cached[2]
+
+    def _lqr(self, x_goal: np.ndarray, u_goal: np.ndarray) -> np.ndarray:
+        import scipy.linalg
+
+        A, B = self.model.jacobian(x_goal, u_goal)
+        nx = self.model.nx
+        Ad, Bd, _ = DISCRETIZATIONS["zoh"](A[None], B[None], np.zeros((1, nx)), self.dt)
+        try:
+            with np.errstate(all="raise"):
+                P = scipy.linalg.solve_discrete_are(Ad[0], Bd[0], self.Q, self.R)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            return np.array(self.Q_f)
+        if not np.all(np.isfinite(P)):
+            return np.array(self.Q_f)
+        return 0.5 * (P + P.T)
+
     def target(self, data: OCPData, x_goal: np.ndarray, disturbance: np.ndarray | None = None):
         """``(x_target, u_target)``: the goal and the input that holds it, under the
         estimated joint ``disturbance`` (:meth:`~slmpc.models.base.Model.equilibrium`); without one, the
@@ -240,8 +287,45 @@ class OCP:
         require_finite("the model's equilibrium under the disturbance", x_target=x_t, u_target=u_t)
         return np.asarray(x_t, dtype=float), u_t
 
+    def reference_window(self, data: OCPData, reference, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_path (H + 1, nx), u_path (H, nu))``: a :class:`~slmpc.reference.Reference`
+        over the horizon of the step at time ``t`` [s].
+
+        Step ``k`` aims at the reference state at ``t + k dt`` (positions, velocities,
+        :meth:`Model.goal_state <slmpc.models.base.Model.goal_state>` elsewhere) with
+        the input that follows it there (the reference's feed-forward, or
+        :meth:`Model.tracking_input <slmpc.models.base.Model.tracking_input>`),
+        clipped to the bounds. Points on the grid ``t = i dt`` are computed once per
+        reference and kept in ``data`` (a step then computes one new point).
+        """
+        model, H, dt = self.model, self.horizon, self.dt
+        cache = data.reference_cache
+        if cache is None or cache[0] is not reference:
+            reference.check_model(model)
+            cache = data.reference_cache = (reference, {})
+        points = cache[1]
+        i0 = round(t / dt)
+        on_grid = abs(t - i0 * dt) <= 1e-9 * max(1.0, abs(t))
+        keys = range(i0, i0 + H + 1)
+        if not on_grid or any(k not in points for k in keys):
+            times = t + dt * np.arange(H + 1) if not on_grid else dt * np.asarray([k for k in keys if k not in points])
+            x_r, xdot_r = reference.states(model, times)
+            u_ff = reference.sample(times)[3]
+            u_r = np.clip(u_ff, self.u_min, self.u_max) if u_ff is not None else \
+                np.array([model.tracking_input(xk, xdk) for xk, xdk in zip(x_r, xdot_r)])
+            require_finite("the reference", x_path=x_r, u_path=u_r)
+            if not on_grid:
+                return x_r, u_r[:H]
+            if len(points) > 100_000:  # a very long run: forget the past
+                points.clear()
+            for k, xk, uk in zip((k for k in keys if k not in points), x_r, u_r):
+                points[k] = (xk, uk)
+        x_path = np.array([points[k][0] for k in keys])
+        u_path = np.array([points[k][1] for k in keys[:-1]])
+        return x_path, u_path
+
     def transcribe(self, data: OCPData, x: np.ndarray, x_goal: np.ndarray, u_start: np.ndarray | None = None,
-                   disturbance: np.ndarray | None = None, guess=None):
+                   disturbance: np.ndarray | None = None, guess=None, reference=None):
         """The step problem at the measured state ``x`` (step (i) of section 3.4).
 
         Parameters
@@ -261,6 +345,12 @@ class OCP:
             ``(x_pred (H + 1, nx), U (S, nu))``: the last step's plan, for
             ``linearize_along="trajectory"`` (without one the step is linearized at
             ``x`` as usual).
+        reference : tuple, optional
+            ``(x_path (H + 1, nx), u_path (H, nu))`` from :meth:`reference_window`:
+            tracking; each prediction step aims at its own point (``x_goal`` is then
+            ignored: the path's last point is the terminal goal). Under a
+            disturbance the whole path is shifted by the correction of the target
+            at its last point.
 
         Returns
         -------
@@ -272,25 +362,52 @@ class OCP:
             The linearization or its discretization holds NaN or infinity (the stage
             and matrix are named).
         """
-        x_goal, u_goal = self.target(data, x_goal, disturbance)
+        path = None
+        if reference is None:
+            x_goal, u_goal = self.target(data, x_goal, disturbance)
+        else:
+            path = self._path(reference, disturbance)
+            x_goal, u_goal = path[0][-1], path[1][-1]
         if u_start is None:
-            u_start = u_goal
+            u_start = u_goal if path is None else path[1][0]
+        Q_f, Q_f_blocks = self.terminal_weight(data, x_goal, u_goal)
         if self.nonlinear:
             model = self.model if disturbance is None else Disturbed(self.model, disturbance)
             return NonlinearProblem(model, self.dt, self.integrator, x, x_goal, u_goal[None], self.Q, self.R,
-                                    self.Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
-                                    self.model.nx, self.model.nu, u_start, state_limits=data.full_limits)
+                                    Q_f, self.u_min[None], self.u_max[None], self.horizon, self.segments,
+                                    self.model.nx, self.model.nu, u_start, *_one_block(path),
+                                    state_limits=data.full_limits)
         if self.linearize_along == "trajectory" and guess is not None:
-            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess)
+            return self._along(data, x, x_goal, u_goal, u_start, disturbance, guess, path, Q_f)
         disc = self.discrete_model(data, x, u_start, disturbance)
         idx = data.index
-        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance) if self.coupling_iterations else None
+        coupled = self._coupled(data, x, x_goal, u_goal, u_start, disturbance, path, Q_f) \
+            if self.coupling_iterations else None
+        blocks = (None, None) if path is None else \
+            (idx.gather_state(path[0]).transpose(1, 0, 2).copy(), idx.gather_input(path[1]).transpose(1, 0, 2).copy())
         return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
-                             data.Q, data.R, data.Q_f, data.lo, data.hi, self.horizon, self.segments,
-                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations,
+                             data.Q, data.R, Q_f_blocks, data.lo, data.hi, self.horizon, self.segments,
+                             self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks,
                              state_limits=data.state_limits)
 
-    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess):
+    def _path(self, reference, disturbance):
+        """A reference window, checked, and shifted under a disturbance by the target's
+        correction at its last point (exact for a path that ends at rest)."""
+        x_path, u_path = (np.asarray(a, dtype=float) for a in reference)
+        H, nx, nu = self.horizon, self.model.nx, self.model.nu
+        if x_path.shape != (H + 1, nx) or u_path.shape != (H, nu):
+            raise ShapeError(f"reference must be (x_path ({H + 1}, {nx}), u_path ({H}, {nu})), got "
+                             f"{x_path.shape} and {u_path.shape}")
+        if disturbance is not None:
+            x_end = x_path[-1]
+            x_t, u_t = self.model.equilibrium(x_end, disturbance)
+            u_0 = self.model.equilibrium(x_end)[1]
+            x_path = x_path + (np.asarray(x_t, dtype=float) - x_end)
+            u_path = np.clip(u_path + (np.asarray(u_t, dtype=float) - u_0), self.u_min, self.u_max)
+            require_finite("the reference under the disturbance", x_path=x_path, u_path=u_path)
+        return x_path, u_path
+
+    def _along(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, guess, path=None, Q_f=None):
         """The LTV step problem along the last plan shifted by one step (:mod:`.ltv`)."""
         from .ltv import LTVProblem
 
@@ -315,11 +432,13 @@ class OCP:
         Ad, Bd, cd = DISCRETIZATIONS[self.discretization](A, B, c, self.dt)
         require_finite(f"discretization {self.discretization!r}", Ad=Ad, Bd=Bd, cd=cd)
         data.factorization = None
+        Q_f = self.Q_f if Q_f is None else Q_f
         return LTVProblem(Ad, Bd, cd, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
-                          self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
-                          u_start, state_limits=data.full_limits)
+                          self.R[None], Q_f[None], self.u_min[None], self.u_max[None], H, self.segments, nx, nu,
+                          u_start, *_one_block(path), state_limits=data.full_limits)
 
-    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance) -> LinearProblem:
+    def _coupled(self, data: OCPData, x, x_goal, u_goal, u_start, disturbance, path=None,
+                 Q_f=None) -> LinearProblem:
         """The step on the full Fixed-State model (one block), from the factorization the
         Coupled-Torque transcription just made."""
         _, factorization = data.factorization
@@ -332,9 +451,10 @@ class OCP:
         full = full_block(self.model.nx, self.model.nu)
         disc = DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd), full,
                               self.dt, self.discretization)
+        Q_f = self.Q_f if Q_f is None else Q_f
         return LinearProblem(disc, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
-                             self.R[None], self.Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
-                             self.segments, self.model.nx, self.model.nu, u_start)
+                             self.R[None], Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
+                             self.segments, self.model.nx, self.model.nu, u_start, None, 0, *_one_block(path))
 
     def discrete_model(self, data: OCPData, x: np.ndarray, u_start: np.ndarray,
                        disturbance: np.ndarray | None = None) -> DiscreteBlocks:
@@ -397,6 +517,11 @@ class OCPData:
     step_model : tuple or None
         ``(x, AffineBlocks, Ad, Bd, cd)``: the last step's linearized and discretized
         model by blocks, the prediction model of a Coupled-Torque estimator.
+    reference_cache : tuple or None
+        ``(reference, {i: (x_r, u_r)})``: the points of the reference being tracked
+        on the grid ``t = i dt`` (:meth:`OCP.reference_window`).
+    terminal_cache : tuple or None
+        ``(x_goal, Q_f, Q_f by blocks)`` under ``terminal="lqr"`` (:meth:`OCP.terminal_weight`).
     state_limits, full_limits : StateLimits or None
         The joint limits in the block layout, and on the full state (one block: the
         nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
@@ -413,6 +538,8 @@ class OCPData:
     u_goal: np.ndarray | None = None
     factorization: tuple | None = None
     step_model: tuple | None = None
+    reference_cache: tuple | None = None
+    terminal_cache: tuple | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
 
@@ -423,6 +550,14 @@ class OCPData:
     @property
     def block_inputs(self) -> int:
         return self.lo.shape[1]
+
+
+def _one_block(path) -> tuple:
+    """``(x_path (1, H + 1, nx), u_path (1, H, nu))`` of a one-block problem, or
+    ``(None, None)`` for a fixed goal."""
+    if path is None:
+        return None, None
+    return np.asarray(path[0], dtype=float)[None], np.asarray(path[1], dtype=float)[None]
 
 
 class Disturbed(Model):

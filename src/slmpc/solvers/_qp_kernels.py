@@ -35,81 +35,200 @@ SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 # ----------------------------------------------------------------------------------------
 # per block
 @njit(cache=True)
-def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, Rur):
-    """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant."""
+def _segment_workspace(seg, segments, ns, nb):
+    """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
+    segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
+    ``Q Phi (Lmax, ns, m)``, ``M_L (Lmax + 1, m, m)``, ``My (m, m)`` and four
+    ``(m,)``/``(ns,)`` vectors, ``m = ns + nb``."""
+    H = seg.shape[0]
+    first = np.zeros(segments + 1, dtype=np.int64)
+    for k in range(H):
+        first[seg[k] + 1] = k + 1
+    for s in range(1, segments + 1):
+        first[s] = max(first[s], first[s - 1])
+    Lmax = 0
+    for s in range(segments):
+        Lmax = max(Lmax, first[s + 1] - first[s])
+    m = ns + nb
+    return (first, np.zeros((Lmax + 1, ns, m)), np.zeros((Lmax + 1, ns)), np.zeros((max(Lmax, 1), ns, m)),
+            np.zeros((Lmax + 1, m, m)), np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m), np.empty(ns))
+
+
+@njit(cache=True)
+def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws):
+    """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
+
+    ``x_ref`` is ``(1, ns)`` (a fixed goal) or ``(H + 1, ns)`` (a reference per
+    prediction step); ``u_ref`` is ``(1, nb)`` or ``(H, nb)``. ``Q``, ``R`` and
+    ``Q_f`` are symmetric.
+
+    The input is constant on each segment, so the recursion runs over segments, not
+    steps: inside a segment of ``L`` steps that starts at ``x_b`` with input ``u``,
+    ``x_{b+i} = Phi_i [x_b; u] + d_i`` with ``Phi_i = [A^i, sum_{j<i} A^j B]`` and
+    ``d_i = sum_{j<i} A^j c``, so the segment's state cost is the quadratic
+    ``y' M_L y + 2 y' m + const`` of ``y = [x_b; u]`` with ``M_L = sum_{i<L} Phi_i' Q Phi_i``,
+    made once per step for every segment length. The horizon's sensitivities
+    ``G_b = dx_b / dz`` are then propagated once per segment by ``A^L``; this does
+    ``H / S`` times less work than a step-by-step recursion (the independent
+    matrix-power form is :func:`slmpc.solvers.qp.condense`).
+    """
     ns, nb = B.shape
     H = seg.shape[0]
     n = Pj.shape[0]
-    G[:, :] = 0.0
+    S = n // nb
+    m = ns + nb
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e = ws  # t = [f_b; 0], Mt = My t + lin
+    Lmax = Phi.shape[0] - 1
+    # Phi_i, d_i for i = 0 .. Lmax, Q Phi_i, and the cumulative M_L
+    Phi[0] = 0.0
+    d[0] = 0.0
+    Mcum[0] = 0.0
+    for a in range(ns):
+        Phi[0, a, a] = 1.0
+    for i in range(Lmax):
+        for a in range(ns):
+            for col in range(m):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * Phi[i, b, col]
+                QPhi[i, a, col] = acc
+        for r in range(m):
+            for col in range(r, m):
+                acc = 0.0
+                for a in range(ns):
+                    acc += Phi[i, a, r] * QPhi[i, a, col]
+                Mcum[i + 1, r, col] = Mcum[i, r, col] + acc
+                Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
+        # Phi_{i+1} = A Phi_i + [0, B],  d_{i+1} = A d_i + c
+        for a in range(ns):
+            for col in range(m):
+                acc = 0.0
+                for b in range(ns):
+                    acc += A[a, b] * Phi[i, b, col]
+                Phi[i + 1, a, col] = acc
+            for b in range(nb):
+                Phi[i + 1, a, ns + b] += B[a, b]
+            acc = c[a]
+            for b in range(ns):
+                acc += A[a, b] * d[i, b]
+            d[i + 1, a] = acc
     for a in range(ns):
         xf[a] = x0[a]
+    G[:, :] = 0.0
     const = 0.0
-    urRur = 0.0
-    for a in range(nb):
-        acc = 0.0
-        for b in range(nb):
-            acc += R[a, b] * u_ref[b]
-        Rur[a] = acc
-        urRur += u_ref[a] * acc
-    ncol = 0  # columns of G that can be non-zero (segments already entered)
-    for k in range(H + 1):
-        W = Q_f if k == H else Q
+    for s in range(S):
+        k0, L = first[s], first[s + 1] - first[s]
+        off = s * nb
+        ncol = off  # columns of G that can be non-zero (segments already entered)
+        # the segment's cost in y = [x_b; u]: My, lin, and its constant
+        for r in range(m):
+            for col in range(m):
+                My[r, col] = Mcum[L, r, col]
+            lin[r] = 0.0
+        for a in range(nb):
+            for b in range(nb):
+                My[ns + a, ns + b] += L * R[a, b]
+        for i in range(L):
+            k = k0 + i
+            kx = k if moving_x else 0
+            for a in range(ns):
+                e[a] = d[i, a] - x_ref[kx, a]
+            for r in range(m):
+                acc = 0.0
+                for a in range(ns):
+                    acc += QPhi[i, a, r] * e[a]
+                lin[r] += acc
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * e[b]
+                const += e[a] * acc
+            ku = k if moving_u else 0
+            for a in range(nb):
+                acc = 0.0
+                for b in range(nb):
+                    acc += R[a, b] * u_ref[ku, b]
+                lin[ns + a] -= acc
+                const += u_ref[ku, a] * acc
+        # y = T z + t with T = [G_b; E_s], t = [f_b; 0]
+        for r in range(m):
+            t[r] = xf[r] if r < ns else 0.0
+        for r in range(m):
+            acc = lin[r]
+            for a in range(ns):
+                acc += My[r, a] * t[a]
+            Mt[r] = acc  # My t + lin
         for a in range(ns):
-            f[a] = xf[a] - x_ref[a]
-        # W f and the first ncol columns of W G
+            const += t[a] * (Mt[a] + lin[a])  # t'My t + 2 t'lin
+        # WG = Mxx G (ns x ncol); P += 2 G' Mxx G (upper), 2 G' Mxu at the segment's columns
         for a in range(ns):
-            acc = 0.0
-            for b in range(ns):
-                acc += W[a, b] * f[b]
-            Wf[a] = acc
             for col in range(ncol):
                 WG[a, col] = 0.0
             for b in range(ns):
-                w = W[a, b]
+                w = My[a, b]
                 if w != 0.0:
                     for col in range(ncol):
                         WG[a, col] += w * G[b, col]
         for a in range(ns):
-            const += f[a] * Wf[a]
-        # q += 2 G' W f; upper triangle of P += 2 G' W G
-        for a in range(ns):
-            wfa = 2.0 * Wf[a]
             for col in range(ncol):
                 gac = G[a, col]
                 if gac != 0.0:
-                    qj[col] += gac * wfa
                     g2 = 2.0 * gac
                     for col2 in range(col, ncol):
                         Pj[col, col2] += g2 * WG[a, col2]
-        if k == H:
-            break
-        off = seg[k] * nb
-        # input cost of step k, on segment seg[k]
+                    for b in range(nb):
+                        Pj[col, off + b] += g2 * My[a, ns + b]
+                    qj[col] += g2 * Mt[a]
         for a in range(nb):
-            qj[off + a] -= 2.0 * Rur[a]
-            for b in range(a, nb):  # upper triangle; mirrored below
-                Pj[off + a, off + b] += 2.0 * R[a, b]
-        const += urRur
-        # propagate: G <- A G + B E_s, xf <- A xf + c
-        ncol = max(ncol, off + nb)
+            qj[off + a] += 2.0 * Mt[ns + a]
+            for b in range(a, nb):
+                Pj[off + a, off + b] += 2.0 * My[ns + a, ns + b]
+        # propagate over the segment: G <- A^L G + C_L E_s, f <- A^L f + d_L
         for a in range(ns):
-            acc = c[a]
+            acc = d[L, a]
             for b in range(ns):
-                acc += A[a, b] * xf[b]
+                acc += Phi[L, a, b] * xf[b]
             xn[a] = acc
             for col in range(ncol):
                 Gn[a, col] = 0.0
             for b in range(ns):
-                w = A[a, b]
+                w = Phi[L, a, b]
                 if w != 0.0:
                     for col in range(ncol):
                         Gn[a, col] += w * G[b, col]
             for b in range(nb):
-                Gn[a, off + b] += B[a, b]
+                Gn[a, off + b] = Phi[L, a, ns + b]
         for a in range(ns):
             xf[a] = xn[a]
-            for col in range(ncol):
+            for col in range(off + nb):
                 G[a, col] = Gn[a, col]
+    # terminal cost on x_H = G z + f
+    kx = H if moving_x else 0
+    for a in range(ns):
+        f[a] = xf[a] - x_ref[kx, a]
+    for a in range(ns):
+        acc = 0.0
+        for b in range(ns):
+            acc += Q_f[a, b] * f[b]
+        Wf[a] = acc
+        const += f[a] * acc
+        for col in range(n):
+            WG[a, col] = 0.0
+        for b in range(ns):
+            w = Q_f[a, b]
+            if w != 0.0:
+                for col in range(n):
+                    WG[a, col] += w * G[b, col]
+    for a in range(ns):
+        wfa = 2.0 * Wf[a]
+        for col in range(n):
+            gac = G[a, col]
+            if gac != 0.0:
+                qj[col] += gac * wfa
+                g2 = 2.0 * gac
+                for col2 in range(col, n):
+                    Pj[col, col2] += g2 * WG[a, col2]
     for col in range(n):
         for col2 in range(col + 1, n):
             Pj[col2, col] = Pj[col, col2]
@@ -301,24 +420,28 @@ def _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d,
 
 @njit(cache=True)
 def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
-    """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost."""
+    """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost (references as in
+    :func:`_condense_one`)."""
     ns, nb = B.shape
     H = seg.shape[0]
     for a in range(ns):
         X[0, a] = x0[a]
     cost = 0.0
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
     for k in range(H + 1):
         W = Q_f if k == H else Q
+        kx = k if moving_x else 0
         for a in range(ns):
-            e[a] = X[k, a] - x_ref[a]
+            e[a] = X[k, a] - x_ref[kx, a]
         for a in range(ns):
             for b in range(ns):
                 cost += e[a] * W[a, b] * e[b]
         if k == H:
             break
         s = seg[k]
+        ku = k if moving_u else 0
         for a in range(nb):
-            v[a] = U[s, a] - u_ref[a]
+            v[a] = U[s, a] - u_ref[ku, a]
         for a in range(nb):
             for b in range(nb):
                 cost += v[a] * R[a, b] * v[b]
@@ -340,8 +463,10 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
 
     Parameters
     ----------
-    Ad : (J, ns, ns) array; Bd : (J, ns, nb) array; cd, x0, x_ref : (J, ns) arrays
-    u_ref : (J, nb) array
+    Ad : (J, ns, ns) array; Bd : (J, ns, nb) array; cd, x0 : (J, ns) arrays
+    x_ref : (J, 1, ns) or (J, H + 1, ns) array
+        The goal, or the reference at each prediction step.
+    u_ref : (J, 1, nb) or (J, H, nb) array
     Q, Q_f : (J, ns, ns) arrays; R : (J, nb, nb) array
     seg : (H,) int array
         Segment of each prediction step (non-decreasing).
@@ -358,10 +483,11 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     q = np.zeros((J, n))
     const = np.zeros(J)
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf, Rur = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(nb)
+    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    ws = _segment_workspace(seg, segments, ns, nb)
     for j in range(J):
         const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, Rur)
+                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws)
     return P, q, const
 
 
@@ -470,7 +596,8 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     Pj, qj = np.empty((n, n)), np.empty(n)
     lo, hi = np.empty(n), np.empty(n)
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf, Rur = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(nb)
+    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    ws = _segment_workspace(seg, segments, ns, nb)
     g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     L = np.empty((n, n))
     free = np.empty(n, dtype=np.int64)
@@ -487,7 +614,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
         Pj[:, :] = 0.0
         qj[:] = 0.0
         _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, Rur)
+                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws)
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):

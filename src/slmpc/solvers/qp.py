@@ -20,14 +20,23 @@ Backends:
 
 - ``"osqp"``: one OSQP problem (``osqp`` 1.x) with the blocks' Hessians on the
   diagonal, set up once per problem size and then updated (``Px``, ``q``, ``l``, ``u``)
-  and warm-started each step. Default for one block (Fixed State, Taylor).
+  and warm-started each step. The fallback: ``"auto"`` and ``"daqp"`` hand it a step
+  they failed.
 - ``"batched"``: every block's box QP at once by projected Newton (a Newton step on
   the variables not held at a bound, Armijo backtracking along the projection arc;
   exact once the active set is found, usually in a few iterations), with a primal
   active-set method taking over where projected Newton stalls (see :func:`~slmpc.solvers.qp.box_qp`).
   Compiled with Numba (one fused kernel per step: condense, solve, roll out); the
   vectorized NumPy version (``jit=False``) is its independent second implementation.
-  Default for several blocks (Coupled Torque).
+  What ``"auto"`` runs, for one block (Fixed State, Taylor) and several (Coupled
+  Torque): the fastest correct solver of every warm-started class of step QPs in
+  ``benchmarks/bench_qp_backends.py`` (against OSQP, DAQP, PIQP and ProxQP).
+- ``"daqp"``: DAQP's dual active-set method on each block (the ``qp`` extra;
+  ``slmpc.solvers._dense_backends``), set up once per problem size, then updated and
+  hot-started from its last active set; OSQP solves the step when DAQP fails. The
+  fastest where every step starts cold (``warm_start=False``) on one block with many
+  active bounds (the 70 variables of a 7-joint chain: 2.1 to 2.3 times batched's speed);
+  about half as fast as batched when warm-started.
 
 With every bound infinite the QP is solved in closed form (``P z = -q``, batched).
 
@@ -50,7 +59,7 @@ from ..errors import ArgumentTypeError, ShapeError, unknown_option
 from ..problem import LinearProblem, LTVProblem, segment_of_step
 from .base import Capabilities, SolveResult, Solver, Status
 
-BACKENDS = ("auto", "osqp", "batched")
+BACKENDS = ("auto", "osqp", "batched", "daqp")
 #: OSQP's infinity; bounds beyond it are clipped
 OSQP_INFTY = 1e30
 #: default (eps_abs, eps_rel) per backend
@@ -166,7 +175,7 @@ def condense(problem: LinearProblem, keep_states: bool = True) -> CondensedQP:
     cum_c = np.zeros((H + 1, J, ns))
     cum_c[1:] = np.cumsum(np.einsum("kjab,jb->kja", powers[:H], cd), axis=0)
     x_free = (np.einsum("kjab,jb->kja", powers, problem.x0) + cum_c).transpose(1, 0, 2)  # (J, H+1, ns)
-    f = x_free - problem.x_ref[:, None, :]
+    f = x_free - problem.x_refs  # (J, H+1, ns); a fixed goal broadcasts
     # weights per step: Q for k < H, Q_f at k = H
     WG = np.concatenate([problem.Q[:, None] @ G[:, 1:H], problem.Q_f[:, None] @ G[:, H:]], axis=1)  # (J, H, ns, n)
     Wf = np.concatenate([np.einsum("jab,jkb->jka", problem.Q, f[:, :H]),
@@ -174,12 +183,19 @@ def condense(problem: LinearProblem, keep_states: bool = True) -> CondensedQP:
     G1 = G[:, 1:].reshape(J, H * ns, n)
     P = 2.0 * (G1.transpose(0, 2, 1) @ WG.reshape(J, H * ns, n))
     q = 2.0 * np.einsum("jrn,jr->jn", G1, Wf[:, 1:].reshape(J, H * ns))
-    Rur = np.einsum("jab,jb->ja", problem.R, problem.u_ref)
+    u_refs = problem.u_refs  # (J, 1 or H, nb)
+    Rur = np.einsum("jab,jkb->jka", problem.R, u_refs)
     Pv = P.reshape(J, S, nb, S, nb)
     diag = np.arange(S)
     Pv[:, diag, :, diag, :] += 2.0 * counts[:, None, None, None] * problem.R[None]
-    q.reshape(J, S, nb)[...] -= 2.0 * counts[None, :, None] * Rur[:, None, :]
-    const = np.einsum("jka,jka->j", f, Wf) + H * np.einsum("ja,ja->j", problem.u_ref, Rur)
+    if u_refs.shape[1] == 1:
+        q.reshape(J, S, nb)[...] -= 2.0 * counts[None, :, None] * Rur
+        input_const = H * np.einsum("jka,jka->j", u_refs, Rur)
+    else:  # each segment's sum of its steps' R u_ref_k
+        seg = segment_of_step(H, S)
+        np.add.at(q.reshape(J, S, nb), (slice(None), seg), -2.0 * Rur)
+        input_const = np.einsum("jka,jka->j", u_refs, Rur)
+    const = np.einsum("jka,jka->j", f, Wf) + input_const
     P = 0.5 * (P + P.transpose(0, 2, 1))
     lo = np.tile(problem.lo, (1, S))
     hi = np.tile(problem.hi, (1, S))
@@ -370,7 +386,9 @@ class QPSolver(Solver):
     warm_start : bool
         Start from the previous (shifted) solution; off, every solve starts cold.
     backend : str
-        ``"auto"`` (OSQP for one block, batched for several), ``"osqp"`` or ``"batched"``.
+        ``"auto"`` (batched, and OSQP for a step it fails), ``"osqp"``, ``"batched"`` or
+        ``"daqp"`` (the ``qp`` extra). DAQP takes ``eps_abs`` as its primal tolerance
+        (its stationarity is exact on its working set).
     polish : bool
         OSQP solution polishing. Off by default: osqp 1.x prints "Polishing not
         needed" on every solve without active bounds, whatever ``verbose`` says
@@ -409,6 +427,10 @@ class QPSolver(Solver):
             raise ArgumentTypeError(f"jit must be a bool or None, got {type(jit).__name__} {jit!r}")
         if not isinstance(backend, str) or backend not in BACKENDS:
             raise unknown_option("QP backend", backend, BACKENDS)
+        if backend == "daqp":
+            from .._optional import require
+
+            require("daqp", 'QPSolver(backend="daqp")')
         self.warm_start = bool(warm_start)
         self.polish = bool(polish)
         self.backend = backend
@@ -424,18 +446,16 @@ class QPSolver(Solver):
         super().setup(ocp)
 
     def reset(self) -> None:
-        """Drop the OSQP workspaces (the next solve sets them up again)."""
+        """Drop the OSQP and DAQP workspaces (the next solve sets them up again)."""
         self._osqp = None
+        self._daqp = None
         self._osqp_key: tuple | None = None
         self._pattern = None
-        self._limited = None  # the state-limited QP's (slmpc.solvers.constrained)
 
     # ------------------------------------------------------------------------------------
     def backend_for(self, problem: LinearProblem) -> str:
-        """The backend that solves ``problem``: ``"osqp"`` or ``"batched"``."""
-        if self.backend != "auto":
-            return self.backend
-        return "osqp" if problem.n_blocks == 1 else "batched"
+        """The backend that solves ``problem`` first: ``"osqp"``, ``"batched"`` or ``"daqp"``."""
+        return "batched" if self.backend == "auto" else self.backend
 
     def tolerances(self, backend: str) -> tuple[float, float]:
         """``(eps_abs, eps_rel)`` that ``backend`` runs with."""
@@ -464,8 +484,8 @@ class QPSolver(Solver):
             ``u (S, nu)``, ``cost`` (the predicted cost of ``u``), ``x_pred (H + 1, nx)``,
             ``blocks (J, S, nb)``; ``info`` holds ``backend``, ``residual`` (the dual
             residual: projected gradient, or OSQP's), ``block_iterations`` and ``block_costs``.
-            A problem with ``state_limits`` is solved by OSQP with rows on its predicted
-            states, whatever the backend (:mod:`slmpc.solvers.constrained`).
+            A problem with ``state_limits`` is solved by the interior point of
+            :mod:`slmpc.solvers.constrained` (rows on its predicted states), whatever the backend.
         """
         t0 = time.perf_counter()
         if isinstance(problem, (LinearProblem, LTVProblem)) and problem.state_limits is not None:
@@ -486,6 +506,8 @@ class QPSolver(Solver):
             result = self._solve_jit(problem, z0, t0)
         else:
             result = self._solve_stepwise(problem, z0, cold, backend, use_jit, t0)
+        if self.backend == "auto" and not result.success:
+            result = self._fall_back_to_osqp(problem, z0, cold, use_jit, t0, result)
         if problem.coupled is not None and problem.iterations > 0:
             if not result.success or not np.all(np.isfinite(result.u)):
                 # the frozen blocks failed (an unstable block at torque level): the iterations
@@ -496,11 +518,20 @@ class QPSolver(Solver):
                 result = SolveResult(u=start, cost=float("nan"), status=Status.SOLVED,
                                      message=f"frozen coupling failed ({result.status}: {result.message}); "
                                              "iterating from the warm start", info=result.info)
-            result = self._cooperate(problem, result, t0)
+            result = self._cooperate(problem, result, t0, None if cold else z0)
         return result
 
-    def _cooperate(self, problem: LinearProblem, frozen: SolveResult, t0: float) -> SolveResult:
-        """Iterated Coupled Torque: lower the coupled cost from the frozen-coupling plan
+    def _fall_back_to_osqp(self, problem, z0, cold, use_jit, t0, failed: SolveResult) -> SolveResult:
+        """OSQP on a step the batched solver failed (``info["fallback"]``, both messages)."""
+        result = self._solve_stepwise(problem, z0, cold, "osqp", use_jit, t0)
+        result.info["fallback"] = "osqp"
+        result.message = f"batched: {failed.status} ({failed.message}); {result.message}"
+        return result
+
+    def _cooperate(self, problem: LinearProblem, frozen: SolveResult, t0: float, warm=None) -> SolveResult:
+        """Iterated Coupled Torque: lower the coupled cost from the frozen-coupling plan,
+        or from the last step's plan shifted (``warm``, block layout ``(J, S nb)``) when
+        that is lower on the coupled cost, so that iterations add up over the steps
         (:mod:`slmpc.solvers.cooperative`); the result's cost and prediction are the
         coupled model's, ``info["coupling"]`` the costs and steps of the iterations."""
         from .cooperative import block_variables, cooperate
@@ -509,7 +540,7 @@ class QPSolver(Solver):
         m = full.model
         seg = segment_layout(full.horizon, S)[0]
         if self._use_jit():
-            P, q, const = _kernels().condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_ref, full.u_ref, full.Q,
+            P, q, const = _kernels().condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q,
                                                      full.R, full.Q_f, seg, S)
         else:
             cq = condense(full)
@@ -523,12 +554,17 @@ class QPSolver(Solver):
                 return _kernels().box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
             return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
-        run = cooperate(P[0], q[0], float(const[0]), lo, hi, frozen.u.reshape(-1), var, mask, problem.iterations,
-                        box)
+        start, started = frozen.u.reshape(-1), "frozen"
+        if warm is not None:
+            shifted = np.clip(problem.to_full(np.asarray(warm).reshape(problem.n_blocks, S, problem.block_inputs))
+                              .reshape(-1), lo, hi)
+            if np.all(np.isfinite(shifted)) and not (_quadratic(P[0], q[0], start) <= _quadratic(P[0], q[0], shifted)):
+                start, started = shifted, "warm"
+        run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
         U = np.clip(run.z.reshape(S, nu), full.lo[0], full.hi[0])
         cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
-                                           "frozen_block_cost": frozen.cost})
+                                           "frozen_block_cost": frozen.cost, "start": started})
         return SolveResult(u=U, cost=cost, status=frozen.status,
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
@@ -589,8 +625,8 @@ class QPSolver(Solver):
         model = problem.model
         cq = None
         if use_jit:
-            P, q, _ = _kernels().condense_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref,
-                                                 problem.u_ref, problem.Q, problem.R, problem.Q_f, seg, S)
+            P, q, _ = _kernels().condense_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs,
+                                                 problem.u_refs, problem.Q, problem.R, problem.Q_f, seg, S)
         else:
             cq = condense(problem)
             P, q = cq.P, cq.q
@@ -603,8 +639,8 @@ class QPSolver(Solver):
         z = np.clip(z, lo, hi)
         Ub = z.reshape(J, S, nb)
         if use_jit:
-            costs, X = _kernels().rollout_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref,
-                                                 problem.u_ref, problem.Q, problem.R, problem.Q_f, seg, Ub)
+            costs, X = _kernels().rollout_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs,
+                                                 problem.u_refs, problem.Q, problem.R, problem.Q_f, seg, Ub)
         else:
             costs, X = cq.objective(z), cq.states(z)
         info["block_costs"] = costs
@@ -629,9 +665,33 @@ class QPSolver(Solver):
             info["residual"] = float(residual.max())
             info["block_iterations"] = block_iterations
             return (z, *_batched_outcome(block_iterations, codes, n))
+        if backend == "daqp":
+            return self._solve_daqp(P, q, lo, hi, z0, cold, info)
         z, iterations, status, success, message = self._solve_osqp(P, q, lo, hi, z0, cold, info)
         info["block_iterations"] = np.full(J, iterations, dtype=np.int64)
         return z, iterations, status, success, message
+
+    def _solve_daqp(self, P, q, lo, hi, z0, cold, info):
+        """DAQP on each block (``slmpc.solvers._dense_backends.DAQPBox``); where a
+        block fails, OSQP solves the step (``info["fallback"]``)."""
+        if self._daqp is None:
+            from ._dense_backends import DAQPBox
+
+            self._daqp = DAQPBox(*self.tolerances("daqp"), self.max_iter, self.warm_start)
+        J, n = q.shape
+        out = self._daqp.solve(P, q, lo, hi, cold)
+        if out.codes.max() == 0:
+            info["residual"] = float(out.residual.max())
+            info["block_iterations"] = out.iterations
+            iterations = int(out.iterations.max())
+            return out.z, iterations, Status.SOLVED, True, f"DAQP: {J} block(s) of {n} variables solved in " \
+                                                            f"{iterations} iterations"
+        failed = np.flatnonzero(out.codes).tolist()
+        info["fallback"] = "osqp"
+        info["daqp_status"] = out.raw
+        z, iterations, status, success, message = self._solve_osqp(P, q, lo, hi, z0, cold, info)
+        info["block_iterations"] = np.full(J, iterations, dtype=np.int64)
+        return z, iterations, status, success, f"DAQP failed in block(s) {failed} ({out.raw[failed[0]]}); {message}"
 
     # ------------------------------------------------------------------------------------
     def _solve_jit(self, problem: LinearProblem, z0: np.ndarray, t0: float) -> SolveResult:
@@ -639,7 +699,7 @@ class QPSolver(Solver):
         model, index = problem.model, problem.index
         S = problem.segments
         Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded = _kernels().solve_blocks(
-            model.Ad, model.Bd, model.cd, problem.x0, problem.x_ref, problem.u_ref, problem.Q, problem.R,
+            model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R,
             problem.Q_f, problem.lo, problem.hi, index.states, index.inputs, segment_layout(problem.horizon, S)[0],
             S, problem.nx, problem.nu, z0, *self.tolerances("batched"), self.max_iter)
         n = S * problem.block_inputs
@@ -712,6 +772,12 @@ class QPSolver(Solver):
             x, success = np.full(J * n, np.nan), False
             status = Status.SOLVER_FAILED if status.success else status
         return np.array(x, dtype=float).reshape(J, n), int(result.info.iter), status, success, message
+
+
+def _quadratic(P: np.ndarray, q: np.ndarray, z: np.ndarray) -> float:
+    """``1/2 z'P z + q'z`` (NaN for a non-finite plan)."""
+    with np.errstate(all="ignore"):
+        return float(0.5 * z @ P @ z + q @ z)
 
 
 class PreparedQP:

@@ -1,0 +1,96 @@
+"""Flop counts of the exact QP's step: condensing and solving the box QP.
+
+The conventions of :mod:`slmpc.analysis.flops`: a multiplication, an addition or a
+subtraction is one flop (a square root too); nothing is fused.
+
+Condensing (:func:`condensing_flops`) counts what the compiled kernel
+``slmpc.solvers._qp_kernels.condense_blocks`` executes, per block (``m = ns + nb``,
+``L`` the segments' lengths, ``Lmax`` the longest, ``ncol = s nb`` the columns entered
+before segment ``s``, ``n = S nb``):
+
+- once, for ``i < Lmax``: ``Q Phi_i`` (``2 ns^2 m``), the upper triangle of
+  ``M_{i+1} = M_i + Phi_i' Q Phi_i`` (``(2 ns + 1) m (m + 1) / 2``), ``Phi_{i+1} =
+  A Phi_i + [0, B]`` and ``d_{i+1} = A d_i + c`` (``2 ns^2 m + ns nb + 2 ns^2``);
+- per segment: ``M_L + L R`` (``2 nb^2``); per step of it the linear term and the
+  constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``); ``My t + lin``
+  (``2 ns m``) and ``t'(My t + 2 lin)`` (``3 ns``); ``Mxx G`` (``2 ns^2 ncol``); the
+  updates of ``q`` and ``P`` (``ns (ncol (3 + 2 nb) + ncol (ncol + 1)) + 2 nb +
+  nb (nb + 1)``); the propagation by ``A^L`` (``2 ns^2 + 2 ns^2 ncol``);
+- the terminal cost on ``x_H`` (``ns + 2 ns^2 + 2 ns + 2 ns^2 n + ns (3 n + n (n + 1))``).
+
+Matrices are counted dense (the kernel skips exact zeros of ``M_L``, ``A^L`` and
+``G``, which these dense products rarely have).
+
+The solve (:func:`box_qp_solve_flops`) is counted as the least work of an exact solve,
+whatever the method: one Cholesky factorization of the Hessian on the optimum's free
+variables and its two triangular solves, with the right-hand side that the bounded
+variables give. Every exact method ends with such a step (the batched solver's last
+Newton step, DAQP's final working set); the iterations that find the active set are
+the methods' own and are not counted, so one count serves every backend and GFLOP/s
+compare like with like (a faster backend has proportionally more GFLOP/s).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._validate import positive_int
+
+
+def condensing_flops(problem) -> int:
+    """Flops the compiled kernel executes to condense ``problem``'s blocks.
+
+    Parameters
+    ----------
+    problem : LinearProblem
+
+    Returns
+    -------
+    int
+        Summed over the blocks (see the module docstring).
+    """
+    from ..problem import segment_of_step
+
+    ns, nb = problem.x0.shape[1], problem.block_inputs
+    H, S = problem.horizon, problem.segments
+    lengths = np.bincount(segment_of_step(H, S), minlength=S)
+    m, n = ns + nb, S * nb
+    setup = int(lengths.max()) * (2 * ns * ns * m + (2 * ns + 1) * m * (m + 1) // 2 + 2 * ns * ns * m + ns * nb
+                                  + 2 * ns * ns)
+    per_step = ns + m * (2 * ns + 1) + 2 * ns * ns + 2 * ns + 2 * nb * nb + 3 * nb
+    segments = 0
+    for s, L in enumerate(lengths):
+        ncol = s * nb
+        segments += (2 * nb * nb + int(L) * per_step + 2 * ns * m + 3 * ns + 2 * ns * ns * ncol
+                     + ns * (ncol * (3 + 2 * nb) + ncol * (ncol + 1)) + 2 * nb + nb * (nb + 1)
+                     + 2 * ns * ns + 2 * ns * ns * ncol)
+    terminal = ns + 2 * ns * ns + 2 * ns + 2 * ns * ns * n + ns * (3 * n + n * (n + 1))
+    return int(problem.n_blocks * (setup + segments + terminal))
+
+
+def box_qp_solve_flops(n: int, free: int) -> int:
+    """Flops of the last exact step of a box QP of ``n`` variables, ``free`` of them
+    off their bounds at the optimum: a Cholesky factorization of the ``free x free``
+    Hessian (``m^3/3 + m^2/2 + m/6``), the right-hand side ``q_F + P_FB z_B``
+    (``2 m (n - m)``) and two triangular solves (``2 m^2``).
+
+    Parameters
+    ----------
+    n : int
+    free : int
+        ``0 <= free <= n``.
+
+    Returns
+    -------
+    int
+    """
+    n = positive_int(n, "n")
+    m = int(free)
+    if not 0 <= m <= n:
+        from ..errors import ParameterError
+
+        raise ParameterError(f"free must be between 0 and n = {n}, got {free}")
+    return (2 * m**3 + 3 * m**2 + m) // 6 + 2 * m * (n - m) + 2 * m * m
+
+
+__all__ = ["box_qp_solve_flops", "condensing_flops"]
