@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..linearization.blocks import BlockIndex, full_block
+from .limits import StateLimits, penalized
 from .step import StepProblem
 
 
@@ -42,6 +43,9 @@ class LTVProblem(StepProblem):
     u_start : (nu,) array or None
     x_path : (1, H + 1, nx) array or None; u_path : (1, H, nu) array or None
         Tracking: the reference of each prediction step.
+    state_limits : StateLimits or None
+        Joint limits on the predicted states (one block); the rollout's cost carries
+        their penalty.
     """
 
     As: np.ndarray
@@ -62,6 +66,7 @@ class LTVProblem(StepProblem):
     u_start: np.ndarray | None = None
     x_path: np.ndarray | None = None
     u_path: np.ndarray | None = None
+    state_limits: StateLimits | None = None
     coupled = None
     iterations = 0
     n_blocks = 1
@@ -86,7 +91,7 @@ class LTVProblem(StepProblem):
             X[k + 1, 0] = x
         e = x - xs[-1]
         cost += np.einsum("pi,pi->p", e @ self.Q_f[0], e)
-        return cost[None], X
+        return penalized(self.state_limits, cost[None], X)
 
     def to_full(self, Ub: np.ndarray) -> np.ndarray:
         return Ub[0]

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..discretization import DiscreteBlocks
 from ..linearization.blocks import BlockIndex
+from .limits import StateLimits, penalized
 
 
 @lru_cache(maxsize=64)
@@ -153,6 +154,9 @@ class LinearProblem(StepProblem):
         Tracking: the reference state of each prediction step (``x_ref`` is its last).
     u_path : (J, H, nb) array or None
         Tracking: the reference input of each step (``u_ref`` is its last).
+    state_limits : StateLimits or None
+        Joint position and speed limits on the predicted block states
+        (:mod:`slmpc.problem.limits`); the rollout's cost carries their penalty.
     """
 
     model: DiscreteBlocks
@@ -173,6 +177,7 @@ class LinearProblem(StepProblem):
     iterations: int = 0
     x_path: np.ndarray | None = None
     u_path: np.ndarray | None = None
+    state_limits: StateLimits | None = None
 
     @property
     def index(self) -> BlockIndex:
@@ -210,7 +215,7 @@ class LinearProblem(StepProblem):
             X[k + 1] = x
         e = x - xs[:, -1, None]
         cost += np.einsum("jpi,jpi->jp", e @ self.Q_f, e)
-        return cost, X
+        return penalized(self.state_limits, cost, X)
 
     def to_full(self, Ub: np.ndarray) -> np.ndarray:
         """One candidate per block ``(J, S, nb)`` -> full ``(S, nu)``."""
@@ -231,7 +236,8 @@ class NonlinearProblem(StepProblem):
     Candidates are rolled out through ``model.dynamics_batch`` with explicit Euler or
     RK4 over each ``dt``. Same cost and segment layout as :class:`LinearProblem`, with
     a single block (so ``x0`` and ``x_ref`` are ``(nx,)``, ``u_ref``, ``lo`` and ``hi``
-    are ``(1, nu)``; a reference is ``x_path (1, H + 1, nx)``, ``u_path (1, H, nu)``).
+    are ``(1, nu)``; a reference is ``x_path (1, H + 1, nx)``, ``u_path (1, H, nu)``);
+    ``state_limits`` (one block) adds its penalty to the cost.
     """
 
     model: object
@@ -252,6 +258,7 @@ class NonlinearProblem(StepProblem):
     u_start: np.ndarray | None = None
     x_path: np.ndarray | None = None
     u_path: np.ndarray | None = None
+    state_limits: StateLimits | None = None
 
     n_blocks = 1
 
@@ -284,7 +291,7 @@ class NonlinearProblem(StepProblem):
             e = x - xs[0, -1]
             cost += np.einsum("pi,pi->p", e @ self.Q_f, e)
         cost = np.where(np.isfinite(cost), cost, np.inf)
-        return cost[None], X
+        return penalized(self.state_limits, cost[None], X)
 
     def to_full(self, Ub):
         return Ub[0]

@@ -484,8 +484,14 @@ class QPSolver(Solver):
             ``u (S, nu)``, ``cost`` (the predicted cost of ``u``), ``x_pred (H + 1, nx)``,
             ``blocks (J, S, nb)``; ``info`` holds ``backend``, ``residual`` (the dual
             residual: projected gradient, or OSQP's), ``block_iterations`` and ``block_costs``.
+            A problem with ``state_limits`` is solved by the interior point of
+            :mod:`slmpc.solvers.constrained` (rows on its predicted states), whatever the backend.
         """
         t0 = time.perf_counter()
+        if isinstance(problem, (LinearProblem, LTVProblem)) and problem.state_limits is not None:
+            from .constrained import solve_limited
+
+            return solve_limited(self, problem, warm, t0)
         if isinstance(problem, LTVProblem):
             return self._solve_ltv(problem, warm, t0)
         if not isinstance(problem, LinearProblem):
