@@ -124,6 +124,118 @@ def test_disturbance_bound_defaults_to_the_inputs_authority():
     assert np.all(np.isinf(KalmanEstimator(slmpc.robots.two_link(), 0.02).d_max))  # unbounded torques
 
 
+# -- the compiled step against its NumPy twin and scipy ------------------------------------------
+def _augmented_expm(A, G, dt):
+    """scipy's exponential of the whole augmented matrix: the rows of the state."""
+    n, m = G.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, G
+    return sla.expm(dt * M)[:n]
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 40.0, 3000.0])
+@pytest.mark.parametrize("n, m", [(1, 1), (4, 3), (14, 8)])
+def test_block_exponential_equals_scipy_expm(scale, n, m):
+    from slmpc.estimation._kalman_kernels import PADE13, zoh_augmented
+
+    rng = np.random.default_rng(n + m)
+    # stable (as a damped arm is) and up to ||dt A|| ~ 100, so 0 to 5 squarings; the constant
+    # columns far larger than A (gravity in the held constant)
+    A = scale * (rng.standard_normal((n, n)) - 1.5 * np.sqrt(n) * np.eye(n))
+    G = 1e3 * rng.standard_normal((n, m))
+    out = np.empty((n, n + m))
+    zoh_augmented(A, G, 0.01, PADE13, out)
+    ref = _augmented_expm(A, G, 0.01)
+    for block in (slice(0, n), slice(n, n + m)):  # E and H, each to its own scale
+        np.testing.assert_allclose(out[:, block], ref[:, block], rtol=0, atol=1e-12 * np.abs(ref[:, block]).max())
+
+
+def test_block_exponential_of_the_chain_and_of_non_finite_input():
+    from slmpc.estimation._kalman_kernels import PADE13, zoh_augmented
+
+    model = slmpc.robots.inner_pd(slmpc.robots.planar_chain(7, m=1.0, l=0.3, lc=0.15, inertia=0.01), kp=20.0,
+                                  kd=5.0)
+    x = np.concatenate([np.full(7, -0.3), np.linspace(-2, 2, 7)])
+    A, B, c = model.factorized(x)
+    G = np.column_stack([model.joint_force_from(x, (A, B, c)), B @ x[:7] + c])  # ||dt A||_1 ~ 75: stiff
+    out = np.empty((14, 22))
+    zoh_augmented(A, G, 0.01, PADE13, out)
+    ref = _augmented_expm(A, G, 0.01)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    A[3, 2] = np.nan
+    zoh_augmented(A, G, 0.01, PADE13, out)
+    assert np.all(np.isnan(out))
+
+
+def _filter_case(case):
+    """``(model, estimator options, x0, u(t), disturbance(t, x))`` of a twin run."""
+    two = inner_pd_arm()
+    jump = lambda t, x: np.array([3.0, -2.0]) if t > 0.6 else np.zeros(2)  # noqa: E731 - a contact begins
+    wobble = lambda t: two.equilibrium_input(two.goal_state([0.3, 0.2])) + 0.2 * np.sin(3 * t)  # noqa: E731
+    if case == "chain":
+        chain = slmpc.robots.inner_pd(slmpc.robots.planar_chain(7, m=1.0, l=0.3, lc=0.15, inertia=0.01), kp=20.0,
+                                      kd=5.0)
+        return (chain, {}, chain.goal_state(np.full(7, -0.3)), lambda t: np.full(7, 0.2) + 0.1 * np.sin(5 * t),
+                lambda t, x: np.where(np.arange(7) < 3, 5.0, 0.0) * (t > 0.3))
+    if case == "soft":
+        soft = slmpc.robots.load("king_louie_arm")
+        x0 = soft.goal_state(np.zeros(soft.n))
+        u0 = soft.equilibrium_input(soft.goal_state(np.full(soft.n, 0.2)))
+        return soft, {}, x0, lambda t: u0, None
+    if case == "state":
+        return LinearArm(), {"measured": "state", "noise": [1e-3, 1e-3, 1e-2, 1e-2]}, np.zeros(4), \
+            lambda t: np.array([np.sin(4 * t), 1.0]), None
+    opts = {"taylor": {"linearization": "taylor"}, "delay": {"delay": 2}, "none": {"disturbance": "none"},
+            "saturated": {"d_max": [0.2, 0.1]}, "fixed_state": {}}[case]
+    return two, opts, two.goal_state([0.0, 0.1]), wobble, None if case == "none" else jump
+
+
+@pytest.mark.parametrize("case", ["fixed_state", "taylor", "delay", "none", "saturated", "chain", "soft", "state"])
+def test_compiled_step_equals_the_numpy_step(case):
+    """The kernel and the NumPy filter, fed the same readings: same estimates, covariances,
+    gains and jumps at every step (a jump of the disturbance, the bound and a delay included)."""
+    model, opts, x0, inputs, disturbance = _filter_case(case)
+    dt = 0.01 if case == "chain" else 0.02
+    compiled, numpy_twin = KalmanEstimator(model, dt, **opts), KalmanEstimator(model, dt, jit=False, **opts)
+    plant = Plant(model, x0, disturbance=disturbance) if disturbance else Plant(model, x0)
+    rng = np.random.default_rng(4)
+    u, saturated = None, False
+    for k in range(120):
+        y = plant.x[compiled.measured_indices] + 1e-3 * rng.standard_normal(compiled.ny)
+        a, b = compiled.update(y, u), numpy_twin.update(y, u)
+        # two exponentials (Pade [13/13] by blocks, [6/6] of the whole matrix) and two orders
+        # of summation: equal to rounding, as carried through 120 filter steps; the soft arm's
+        # constant (3e6, its pressures) costs the whole-matrix [6/6] 1e-10 against scipy's expm
+        # (the kernel is within 3e-15 of it there)
+        tol = 1e-6 if case == "soft" else 1e-8
+        for name in ("x", "d"):
+            ref = getattr(b, name)
+            np.testing.assert_allclose(getattr(a, name), ref, rtol=tol, atol=tol * (1 + np.abs(ref).max(initial=0)),
+                                       err_msg=name)
+        np.testing.assert_array_equal(a.saturated, b.saturated)
+        for name in ("P", "gain"):
+            ref = getattr(numpy_twin, name)
+            np.testing.assert_allclose(getattr(compiled, name), ref, rtol=tol, atol=tol * np.abs(ref).max(),
+                                       err_msg=name)
+        assert compiled.jumps == numpy_twin.jumps
+        saturated |= bool(a.saturated.any())
+        u = inputs(k * dt)
+        plant.step(u, dt)
+    if case in ("fixed_state", "taylor", "chain"):
+        assert compiled.jumps >= 1  # the jump branch was taken
+    assert saturated == (case == "saturated")  # the bound was reached, and only there
+
+
+def test_compiled_step_refuses_a_covariance_gone_bad():
+    est = KalmanEstimator(inner_pd_arm(), 0.02)
+    est.update([0.1, 0.2], None)
+    est.P[0, 0] = np.nan
+    with pytest.raises(np.linalg.LinAlgError, match=r"innovation covariance is not positive definite"):
+        est.update([0.1, 0.2], [0.1, 0.2])
+    with pytest.raises(slmpc.ArgumentTypeError, match=r"jit must be a bool, got str 'yes'"):
+        KalmanEstimator(inner_pd_arm(), 0.02, jit="yes")
+
+
 # -- the target ----------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["torque", "inner_pd", "soft"])
 def test_equilibrium_under_a_joint_force_holds_still(name):

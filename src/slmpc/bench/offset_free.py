@@ -14,10 +14,12 @@ Sections (each a measure function returning plain data; plots and the table apar
 - ``blocked``: the two-link arm blocked for 2 s by a rigid block in MuJoCo, then
   released: the disturbance estimate against its bound, the overshoot after release.
 - ``overhead``: the estimator's share of a Coupled-Torque QP step on the 7-joint chain
-  (the task of :mod:`slmpc.bench.step_breakdown`), with and without, alternating.
+  (the task of :mod:`slmpc.bench.step_breakdown`), with and without, interleaved; split
+  into the filter's share and the controller's own (:func:`~slmpc.bench.offset_free.measure_overhead`).
 
 ``quick=True`` shrinks every section (for the tests); the figures of the note come
-from the full run: ``python benchmarks/bench_offset_free.py``.
+from the full run: ``python benchmarks/bench_offset_free.py``. ``--section NAME`` runs
+only those sections and replaces theirs in the results JSON, keeping the others.
 """
 
 from __future__ import annotations
@@ -200,41 +202,130 @@ def measure_blocked(quick: bool = False) -> dict:
 
 
 # ----------------------------------------------------------------------------------------
+class _FixedEstimate:
+    """An "estimator" that hands on the measured state and a constant joint force: what the
+    controller's own offset-free action costs (the target under ``d``, ``F d`` in the
+    prediction) with no filter at all."""
+
+    linearization = None
+
+    def __init__(self, model, dt: float, d: np.ndarray):
+        self.ny, self.nd, self.dt, self.d = model.nx, d.size, dt, d
+        self.d_max = np.full(d.size, np.inf)
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, y, u_applied, *_):
+        from slmpc.estimation import Estimate
+
+        return Estimate(np.array(y, dtype=float), self.d.copy(), np.zeros(self.nd, dtype=bool))
+
+
+#: the variant that isolates the controller's share (``_FixedEstimate``)
+NO_FILTER = "no filter: true state, fixed d"
+#: the variants of the overhead sections: name -> estimator for (model, dt)
+OVERHEAD_VARIANTS = {
+    "without estimator": lambda model, dt: None,
+    "offset-free": lambda model, dt: KalmanEstimator(model, dt),
+    "offset-free, NumPy filter": lambda model, dt: KalmanEstimator(model, dt, jit=False),
+    NO_FILTER: lambda model, dt: _FixedEstimate(model, dt, np.full(model.n, 0.05)),
+}
+
+
+#: consecutive steps of one variant in the interleaved overhead runs
+OVERHEAD_BLOCK = 10
+
+
+def _overhead_runs(model, goal, x0, variants: dict, steps: int, coupling_iterations: int, times: dict,
+                   filter_times=None) -> dict:
+    """Closed-loop CT-QP runs on the chain, one per variant (``name -> estimator``),
+    interleaved: ``OVERHEAD_BLOCK`` steps of one variant, then as many of the next (in
+    an order that rotates), so that all see the same load of a shared machine while each
+    still runs a stretch of steps on its own, as a controller does. Each step's time (ms,
+    past the warm-up) goes into ``times[name]``; with ``filter_times`` each filter's
+    ``update`` is timed too (a shim around it: runs of their own, so that the whole steps
+    are timed without it). Returns each run's final position error."""
+    from slmpc.bench.step_breakdown import DT, HORIZON, SEGMENTS, WARMUP
+
+    n = model.n
+    runs = {}
+    for name, est in variants.items():
+        ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=DT, horizon=HORIZON,
+                         segments=SEGMENTS, Q=[100.0] * n + [1.0] * n, R=0.01, estimator=est,
+                         coupling_iterations=coupling_iterations)
+        if filter_times is not None:
+            ctrl.estimator.update = _timed(est.update, filter_times.setdefault(name, []))
+        runs[name] = (ctrl, slmpc.simulation.Plant(model, x0), isinstance(est, KalmanEstimator))
+    names = list(runs)
+    state = {name: x0.copy() for name in names}
+    for start in range(0, steps, OVERHEAD_BLOCK):
+        turn = (start // OVERHEAD_BLOCK) % len(names)
+        for name in names[turn:] + names[:turn]:
+            ctrl, plant, angles = runs[name]
+            x = state[name]
+            for k in range(start, min(start + OVERHEAD_BLOCK, steps)):
+                t0 = time.perf_counter()
+                u = ctrl.step(x[:n] if angles else x, goal)
+                if k >= WARMUP:
+                    times[name].append(1e3 * (time.perf_counter() - t0))
+                x = plant.step(u, DT)
+            state[name] = x
+    for v in (filter_times or {}).values():
+        del v[:WARMUP]
+    return {name: float(np.abs(x[:n] - goal[:n]).max()) for name, x in state.items()}
+
+
+def _timed(update, into: list):
+    def timed(*args):
+        t0 = time.perf_counter()
+        out = update(*args)
+        into.append(1e3 * (time.perf_counter() - t0))
+        return out
+
+    return timed
+
+
 def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int = 0) -> dict:
-    """Whole CT-QP step on the 7-joint chain with and without the estimator, alternating
-    (``coupling_iterations``: the iterated form, which reaches the goal on this chain)."""
-    from slmpc.bench.step_breakdown import DT, HORIZON, KD, KP, N_LINKS, SEGMENTS, WARMUP
+    """Whole CT-QP step on the 7-joint chain with and without the estimator, interleaved
+    (``coupling_iterations``: the iterated form, which reaches the goal on this chain).
+
+    Variants (``OVERHEAD_VARIANTS``): without an estimator (the full state measured);
+    offset-free with the compiled filter (the default) and with its NumPy twin
+    (``jit=False``, the filter before it was compiled); and ``NO_FILTER``, the true
+    state and a constant ``d`` with no filter, whose excess over the plain step is the
+    controller's own share of offset-free MPC (the target under ``d`` and ``F d`` in the
+    prediction). ``filter_in_step_ms``: the filter's ``update`` inside the closed loop,
+    timed in runs of their own.
+    """
+    from slmpc.bench.step_breakdown import DT, KD, KP, N_LINKS
 
     arm = slmpc.robots.planar_chain(N_LINKS, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
     model = slmpc.robots.inner_pd(arm, kp=KP, kd=KD)
     x0 = np.concatenate([np.full(N_LINKS, -0.3), np.zeros(N_LINKS)])
     goal = np.concatenate([np.full(N_LINKS, 0.2), np.zeros(N_LINKS)])
-    times = {"without estimator": [], "offset-free": []}
-    estimator_ms = []
+    times = {name: [] for name in OVERHEAD_VARIANTS}
     for _ in range(rounds):
-        for name in times:
-            est = KalmanEstimator(model, DT) if name == "offset-free" else None
-            ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=DT, horizon=HORIZON,
-                             segments=SEGMENTS, Q=[100.0] * N_LINKS + [1.0] * N_LINKS, R=0.01, estimator=est,
-                             coupling_iterations=coupling_iterations)
-            plant = slmpc.simulation.Plant(model, x0)
-            x = x0.copy()
-            for k in range(steps):
-                y = x if est is None else x[:N_LINKS]
-                t0 = time.perf_counter()
-                u = ctrl.step(y, goal)
-                if k >= WARMUP:
-                    times[name].append(1e3 * (time.perf_counter() - t0))
-                x = plant.step(u, DT)
-            if est is not None:  # the filter alone, at the states of the run
-                t0 = time.perf_counter()
-                for _ in range(100):
-                    est.update(x[:N_LINKS], u)
-                estimator_ms.append(10.0 * (time.perf_counter() - t0))
-    stats = {k: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))} for k, v in times.items()}
-    ratio = stats["offset-free"]["median"] / stats["without estimator"]["median"]
-    return {**stats, "ratio_median": ratio, "added_percent": 100 * (ratio - 1),
-            "filter_alone_ms": float(np.median(estimator_ms)), "coupling_iterations": coupling_iterations}
+        final_error = _overhead_runs(model, goal, x0, {k: make(model, DT) for k, make in OVERHEAD_VARIANTS.items()},
+                                     steps, coupling_iterations, times)
+    base = float(np.median(times["without estimator"]))
+    stats = {}
+    for name, v in times.items():
+        median = float(np.median(v))
+        stats[name] = {"median": median, "p99": float(np.percentile(v, 99)), "ratio_median": median / base,
+                       "added_percent": 100 * (median / base - 1), "final_error": final_error[name]}
+    filters = ("offset-free", "offset-free, NumPy filter")
+    filter_times: dict = {}
+    _overhead_runs(model, goal, x0, {k: OVERHEAD_VARIANTS[k](model, DT) for k in filters}, steps,
+                   coupling_iterations, {k: [] for k in filters}, filter_times)
+    for name, v in filter_times.items():
+        stats[name]["filter_in_step_ms"] = float(np.median(v))
+        stats[name]["filter_in_step_p99_ms"] = float(np.percentile(v, 99))
+    free = stats["offset-free"]
+    return {**stats, "ratio_median": free["ratio_median"], "added_percent": free["added_percent"],
+            "coupling_iterations": coupling_iterations,
+            "controller_share_percent": stats[NO_FILTER]["added_percent"],
+            "filter_share_percent": free["added_percent"] - stats[NO_FILTER]["added_percent"]}
 
 
 SECTIONS = ("sweep", "monte_carlo", "panda", "soft", "blocked", "overhead", "overhead_iterated")
@@ -283,9 +374,19 @@ def rows(result: dict) -> list[list[str]]:
     for name, what in (("overhead", "CT-QP step, 7 joints"), ("overhead_iterated", "iterated CT-QP (k=3)")):
         if name in result:
             r = result[name]
-            table.append([name, what, f"{r['without estimator']['median']:.3f} -> "
-                          f"{r['offset-free']['median']:.3f} ms median (+{r['added_percent']:.1f} %); filter alone "
-                          f"{r['filter_alone_ms']:.3f} ms"])
+            base = r["without estimator"]
+            for variant in OVERHEAD_VARIANTS:
+                if variant == "without estimator" or variant not in r:
+                    continue
+                v = r[variant]
+                alone = f"; the filter in the step {v['filter_in_step_ms']:.3f} ms" if "filter_in_step_ms" in v else ""
+                table.append([name, f"{what}: {variant}",
+                              f"{base['median']:.3f} -> {v['median']:.3f} ms median ({v['added_percent']:+.1f} %), "
+                              f"p99 {base['p99']:.3f} -> {v['p99']:.3f} ms{alone}"])
+            if "controller_share_percent" in r:
+                table.append([name, f"{what}: offset-free, split",
+                              f"the controller's own {r['controller_share_percent']:+.1f} % (target under d, F d), "
+                              f"the filter's {r['filter_share_percent']:+.1f} %"])
     return table
 
 
@@ -344,11 +445,18 @@ def main(argv=None) -> dict:
         result = run(args.quick, sections, args.workers, progress=bar)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "offset_free_quick.json" if args.quick else "offset_free.json"
-    (args.out / name).write_text(json.dumps(to_jsonable(result), indent=1))
+    path = args.out / name
+    if args.section and path.exists():
+        # some sections only: they replace theirs in the results, each with the machine it ran on
+        kept = json.loads(path.read_text())
+        kept.update({k: {**result[k], "machine": result["machine"]} for k in sections})
+        path.write_text(json.dumps(to_jsonable(kept), indent=1))
+    else:
+        path.write_text(json.dumps(to_jsonable(result), indent=1))
     figures = plot(result, args.out)
     console = Console()
     print_table(console, "Offset-free MPC", ("section", "variant", "result"), rows(result), left=(0, 1, 2))
-    console.print(f"wrote {args.out / name} and {len(figures)} figures")
+    console.print(f"wrote {path} and {len(figures)} figures")
     return result
 
 

@@ -28,10 +28,21 @@ range, at the operating point: the inner PD's ``K_p (q_max - q_min)``, a torque 
 torque range); a force beyond it cannot be cancelled anyway. So while the arm is
 blocked by an obstacle the integrating action stops growing at the bound instead of
 pushing ever harder.
+
+Cost. Under Fixed State the prediction starts where the controller transcribed its
+last step, so the model's factorization there is the controller's (not computed
+again). The rest of a step (the exponential of the augmented model, the prediction of
+the covariance, the change test, the correction) is one compiled call
+(``slmpc.estimation._kalman_kernels``), which takes the exponential by its blocks. On
+the 7-joint chain under a Coupled-Torque QP step of 0.27 ms the filter's update takes
+0.05 ms inside the control loop, against 0.14 ms for the NumPy step
+(``benchmarks/bench_offset_free.py``, section ``overhead``). ``jit=False`` runs the
+NumPy step, the independent implementation the compiled one is tested against.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -50,6 +61,24 @@ JUMP_WINDOW = 5
 #: floor of the measurement noise's standard deviation (a noise of 0 would make the
 #: innovation covariance singular)
 NOISE_FLOOR = 1e-9
+#: what the compiled step is given for the model when it only corrects
+NO_MODEL = (np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0)), np.zeros(0))
+
+
+def _measurement(y, ny: int) -> np.ndarray:
+    """``y`` checked as :func:`~slmpc._validate.as_array` checks it (``(ny,)``, finite),
+    without its general conversion when it is a float array already (each step's case)."""
+    if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (ny,) and np.isfinite(y).all():
+        return y  # only read
+    return as_array(y, "y", (ny,))
+
+
+@functools.cache
+def _kernels():
+    """The compiled step (imported on first use: loading it takes a while)."""
+    from . import _kalman_kernels
+
+    return _kalman_kernels
 
 
 @dataclass
@@ -118,18 +147,31 @@ class KalmanEstimator:
         initial covariance, so it follows within a few steps instead of at the slow
         random-walk rate, and a force that held an arm against an obstacle does not
         fling it past the goal once the obstacle is gone; ``None`` turns this off.
+    jit : bool
+        Run each step as one compiled kernel (``True``, the default:
+        ``slmpc.estimation._kalman_kernels``), or in NumPy (``False``: slower, the
+        independent second implementation the tests compare it with).
+
+    Notes
+    -----
+    ``z``, ``P`` and ``gain`` (the estimate, its covariance and the last Kalman gain)
+    are the filter's own arrays, overwritten every step; :meth:`update` returns copies.
     """
 
     @checked_keywords
     def __init__(self, model: Model, dt: float, measured="position", disturbance: str = "input", noise=1e-3,
                  process_noise: float = 1.0, disturbance_rate: float = 1.0, d_max=None, delay: int = 0,
-                 linearization: str = "fixed_state", x_ref=None, jump_threshold: float | None = 0.999):
+                 linearization: str = "fixed_state", x_ref=None, jump_threshold: float | None = 0.999,
+                 jit: bool = True):
         if not isinstance(model, Model):
             raise ArgumentTypeError(f"model must be an slmpc Model, got {type(model).__name__}")
         for label, value, choices in (("disturbance", disturbance, DISTURBANCES),
                                       ("linearization", linearization, LINEARIZATIONS)):
             if not isinstance(value, str) or value not in choices:
                 raise unknown_option(f"estimator {label}", value, choices)
+        if not isinstance(jit, (bool, np.bool_)):
+            raise ArgumentTypeError(f"jit must be a bool, got {type(jit).__name__} {jit!r}")
+        self.jit = bool(jit)
         self.model, self.dt = model, positive_float(dt, "dt")
         self.measured_indices = self._measured(measured)
         self.measured = measured if isinstance(measured, str) else "indices"
@@ -226,27 +268,36 @@ class KalmanEstimator:
         return np.where(np.isfinite(reach) & (reach > 0), reach, np.inf)
 
     # -- the linearized augmented model ----------------------------------------------------
-    def discrete_model(self, x: np.ndarray, u: np.ndarray, factorization=None):
-        """``(Phi, cst)``: ``z+ = Phi z + cst`` for ``z = [x, d]`` with ``u`` held over ``dt``.
+    def linearized(self, x: np.ndarray, u: np.ndarray, factorization=None):
+        """``(A, B, c, F)``: ``x' = A x + B u + c + F d`` near ``x`` (exact at ``x``).
 
-        One exact exponential of ``[[A, F, B u + c], [0, 0, 0]]`` (the input enters
-        through the constant: it is known and held). ``factorization``: the model's
-        ``(A, B, c)`` at ``x`` when the controller has it already (Fixed State)."""
-        model, nx, nd = self.model, self.model.nx, self.nd
+        ``factorization``: the model's ``(A, B, c)`` at ``x`` when the controller has
+        it already (Fixed State)."""
+        model = self.model
         if self.linearization == "taylor":
             A, B = model.jacobian(x, u)
             c = model.dynamics(x, u) - A @ x - B @ u
-            factorization = None
+            F = model.joint_force_input(x) if self.nd else None
         else:
             if factorization is None:
                 factorization = model.factorized(x)
             A, B, c = factorization
+            F = model.joint_force_from(x, factorization) if self.nd else None
+        return A, B, c, (np.zeros((model.nx, 0)) if F is None else F)
+
+    def discrete_model(self, x: np.ndarray, u: np.ndarray, factorization=None):
+        """``(Phi, cst)``: ``z+ = Phi z + cst`` for ``z = [x, d]`` with ``u`` held over ``dt``.
+
+        One exact exponential of ``[[A, F, B u + c], [0, 0, 0]]`` (the input enters
+        through the constant: it is known and held), of the whole matrix: the compiled
+        step computes it by blocks (``_kalman_kernels.zoh_augmented``).
+        ``factorization``: as :meth:`linearized`."""
+        A, B, c, F = self.linearized(x, u, factorization)
+        nx, nd = self.model.nx, self.nd
         size = nx + nd + 1
         aug = np.zeros((size, size))
         aug[:nx, :nx] = A
-        if nd:
-            aug[:nx, nx: nx + nd] = model.joint_force_input(x) if factorization is None else \
-                model.joint_force_from(x, factorization)
+        aug[:nx, nx: nx + nd] = F
         aug[:nx, -1] = B @ u + c
         aug *= self.dt
         E = expm(aug)
@@ -284,8 +335,11 @@ class KalmanEstimator:
         self.P: np.ndarray | None = None
         self.gain: np.ndarray | None = None
         self._inputs: list[np.ndarray] = []  # the last delay + 1 inputs applied
-        self._surprised = 0  # consecutive steps whose innovation failed the chi-square test
-        self._window: list[np.ndarray] = []  # the last innovations (the windowed test)
+        self._window = np.zeros((JUMP_WINDOW, self.ny))  # the last innovations, a ring (the windowed test)
+        # [innovations in the window, its next slot, consecutive steps whose innovation
+        # failed the chi-square test]
+        self._counters = np.zeros(3, dtype=np.int64)
+        self._state_key = b""  # the bytes of the estimate's state (is a factorization at it?)
         self.jumps = 0
 
     @property
@@ -311,7 +365,8 @@ class KalmanEstimator:
             finite = np.isfinite(self.d_max)
             p0[nx:] = np.where(finite, np.where(finite, self.d_max, 1.0) ** 2 / 9.0, 100.0)
         self.P = np.diag(p0)
-        self._P0_dd = np.diag(p0[nx:])
+        self.gain = np.zeros((nx + self.nd, self.ny))
+        self._P0_dd = p0[nx:].copy()
 
     def update(self, y, u_applied, factorization=None) -> Estimate:
         """One step: predict over the last ``dt`` with the input applied, correct with ``y``.
@@ -332,31 +387,54 @@ class KalmanEstimator:
         Estimate
             At the time of the step (predicted forward over ``delay`` steps).
         """
-        y = as_array(y, "y", (self.ny,))
+        y = _measurement(y, self.ny)
         nx = self.model.nx
         if self.z is None:
             self._initialize(y)
         elif u_applied is not None:
-            self._inputs.append(np.asarray(u_applied, dtype=float).copy())
-            if len(self._inputs) > self.delay:
-                known = None
-                if factorization is not None and self.delay == 0 and np.array_equal(factorization[0], self.z[:nx]):
-                    known = factorization[1]
-                self._predict(self._inputs[-self.delay - 1], known)
-            self._correct(y)
+            self._inputs.append(np.array(u_applied, dtype=float))
+            predict = len(self._inputs) > self.delay
+            u = self._inputs[-self.delay - 1] if predict else None
+            known = None
+            if predict and factorization is not None and self.delay == 0 \
+                    and np.asarray(factorization[0]).tobytes() == self._state_key:
+                known = factorization[1]  # the controller's, at the estimate
+            if self.jit:
+                self._step_compiled(y, u, known)
+            else:
+                if predict:
+                    self._predict(u, known)
+                self._correct(y)
         if len(self._inputs) > self.delay + 1:
             del self._inputs[: len(self._inputs) - self.delay - 1]
         z = self.z
+        self._state_key = z[:nx].tobytes()
         for u in self._inputs[len(self._inputs) - self.delay:] if self.delay else ():
             Phi, cst = self.discrete_model(z[:nx], u)
             z = Phi @ z + cst
         d = z[nx:].copy()
         return Estimate(z[:nx].copy(), d, np.abs(d) >= self.d_max * (1 - 1e-12))
 
+    def _step_compiled(self, y: np.ndarray, u: np.ndarray | None, factorization) -> None:
+        """Predict (with ``u``, unless ``None``) and correct in one call of the kernel."""
+        kernels = _kernels()
+        predict = u is not None
+        if predict:
+            A, B, c, F = map(np.ascontiguousarray, self.linearized(self.z[: self.model.nx], u, factorization))
+        else:
+            A, B, c, F, u = NO_MODEL
+        code = kernels.kalman_step(
+            A, B, c, F, u, self.dt, kernels.PADE13, predict, self.z, self.P, self.W, self.measured_indices, self.V,
+            y, self.d_max, self._P0_dd, self._nis_limit, self.jump_reset, self._window, self._counters, self.gain)
+        if code == kernels.NOT_DEFINITE:
+            raise np.linalg.LinAlgError("the Kalman filter's innovation covariance is not positive definite "
+                                        "(a non-finite covariance): reset() the estimator")
+        self.jumps += code == kernels.JUMPED
+
     def _predict(self, u: np.ndarray, factorization=None) -> None:
         Phi, cst = self.discrete_model(self.z[: self.model.nx], u, factorization)
-        self.z = Phi @ self.z + cst
-        self.P = Phi @ self.P @ Phi.T + self.W
+        self.z[:] = Phi @ self.z + cst
+        self.P[:] = Phi @ self.P @ Phi.T + self.W
 
     def _correct(self, y: np.ndarray) -> None:
         # C selects measured states: C P C' and P C' are slices of P, no products
@@ -365,33 +443,34 @@ class KalmanEstimator:
         S = PCt[idx] + self.V
         nu = y - self.z[idx]
         if self.nd and self._nis_limit < math.inf:
-            self._surprised = self._surprised + 1 if nu @ np.linalg.solve(S, nu) > self._nis_limit else 0
+            count = self._counters
+            count[2] = count[2] + 1 if nu @ np.linalg.solve(S, nu) > self._nis_limit else 0
             # a slow jump (a release: the arm starts moving) shows as a run of innovations of
             # one sign; their mean over a window is tested on the same chi-square level
-            self._window.append(nu)
-            if len(self._window) > JUMP_WINDOW:
-                del self._window[0]
+            self._window[count[1]] = nu
+            count[1] = (count[1] + 1) % JUMP_WINDOW
+            count[0] = min(count[0] + 1, JUMP_WINDOW)
             biased = False
-            if len(self._window) == JUMP_WINDOW:
-                mean = np.mean(self._window, axis=0)
+            if count[0] == JUMP_WINDOW:
+                mean = self._window.mean(axis=0)
                 biased = JUMP_WINDOW * (mean @ np.linalg.solve(S, mean)) > self._nis_limit
-            if self._surprised >= 2 or biased:  # twice in a row, or a biased run: a jump, not an outlier
+            if count[2] >= 2 or biased:  # twice in a row, or a biased run: a jump, not an outlier
                 nx = self.model.nx
                 P = P.copy()
                 P[nx:, :] = 0.0
                 P[:, nx:] = 0.0
-                P[nx:, nx:] = self._P0_dd
+                P[nx:, nx:] = np.diag(self._P0_dd)
                 if self.jump_reset:
                     self.z[nx:] = 0.0  # what held before the jump says nothing of what holds after it
                 PCt = P[:, idx]
                 S = PCt[idx] + self.V
-                self._surprised, self.jumps = 0, self.jumps + 1
-                self._window.clear()
+                count[:] = 0
+                self.jumps += 1
         K = np.linalg.solve(S, PCt.T).T  # P C' S^-1 (S symmetric)
-        self.z = self.z + K @ nu
+        self.z += K @ nu
         P = P - K @ PCt.T  # (I - K C) P with the optimal gain
-        self.P = 0.5 * (P + P.T)
-        self.gain = K
+        self.P[:] = 0.5 * (P + P.T)
+        self.gain[:] = K
         if self.nd:
             nx = self.model.nx
             self.z[nx:] = np.clip(self.z[nx:], -self.d_max, self.d_max)

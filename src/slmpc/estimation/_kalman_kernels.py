@@ -1,0 +1,368 @@
+"""Compiled step of :class:`~slmpc.estimation.KalmanEstimator` (Numba).
+
+A control step of the filter is one call of :func:`kalman_step`: the exact
+discretization of the augmented model, the prediction of the estimate and its
+covariance, the chi-square change detection and the correction. In NumPy the same
+step is some forty small array calls, each costing more in Python than in arithmetic
+(on the 7-joint chain, 0.14 ms in the control loop against a Coupled-Torque QP step of
+0.27 ms; this call and its Python wrapper, 0.05 ms). The NumPy path of the estimator
+(``KalmanEstimator(..., jit=False)``) is the independent second implementation the
+tests compare this one with.
+
+- :func:`zoh_augmented`: ``expm(dt [[A, G], [0, 0]]) = [[E, H], [0, I]]`` by its
+  blocks. The filter's augmented matrix ``[[A, F, B u + c], [0, 0, 0]]`` has this
+  form with ``G = [F, B u + c]``; every power and every polynomial of it keeps the
+  form (``[[X, Y], [0, sigma I]]``), so each product costs ``n^2 (n + m)`` instead of
+  ``(n + m)^3``, and the scaling follows ``dt A`` alone (below).
+- :func:`kalman_step`: the fused predict / detect / correct.
+
+Method of :func:`zoh_augmented`: scaling and squaring with the [13/13] Padé
+approximant (Higham, "The scaling and squaring method for the matrix exponential
+revisited", SIAM J. Matrix Anal. Appl. 26, 2005: its evaluation in six products, and
+its bound ``THETA13`` below which the backward error is under the unit roundoff). The
+approximant's backward error is a power series in the matrix whose terms past degree
+26 are ``c_k [[A^k, A^(k-1) G], [0, 0]]``; with ``||dt A||_1 <= THETA13`` the error of
+the ``G`` block relative to ``||G||`` is bounded by the same series as that of ``A``,
+so the norm of ``G`` (the held input and the model's constant, which can be large)
+needs no squarings of its own. Tested against :func:`scipy.linalg.expm`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: coefficients b_0 .. b_13 of the [13/13] Padé approximant (Higham 2005, eq. 2.12)
+PADE13 = np.array([64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+                   129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
+                   40840800.0, 960960.0, 16380.0, 182.0, 1.0])
+#: 1-norm of ``dt A`` up to which the [13/13] approximant needs no scaling (Higham 2005, table 2.3)
+THETA13 = 5.371920351148152
+#: return codes of :func:`kalman_step`
+STEPPED, JUMPED, NOT_DEFINITE = 0, 1, 2
+
+
+# ----------------------------------------------------------------------------------------
+# block upper-triangular matrices [[X, Y], [0, sigma I]], stored as T = [X | Y] (n, n + m)
+@njit(cache=True)
+def _times(L, R, sigma_r, out, LX):
+    """``out = L R`` for ``L = [[L_X, L_Y], [0, .]]``, ``R = [[R_X, R_Y], [0, sigma_r I]]``:
+    ``[L_X R_X | L_X R_Y + sigma_r L_Y]`` (the product's sigma is the caller's). ``LX (n, n)``:
+    scratch for the contiguous ``L_X`` BLAS needs (at these sizes BLAS is twice the loops' speed)."""
+    n, w = L.shape
+    LX[:, :] = L[:, :n]
+    np.dot(LX, R, out)
+    if sigma_r != 0.0:
+        for i in range(n):
+            for j in range(n, w):
+                out[i, j] += sigma_r * L[i, j]
+
+
+@njit(cache=True)
+def _even(out, add, M6, M4, M2, c6, c4, c2, c0):
+    """``out = c6 M6 + c4 M4 + c2 M2 + c0 I`` (``I`` on the ``X`` block), added to ``out`` if ``add``."""
+    n, w = out.shape
+    for i in range(n):
+        for j in range(w):
+            term = c6 * M6[i, j] + c4 * M4[i, j] + c2 * M2[i, j]
+            out[i, j] = out[i, j] + term if add else term
+        out[i, i] += c0
+
+
+@njit(cache=True)
+def _solve_left(D, N):
+    """Overwrite ``N (n, w)`` with ``D^-1 N`` for ``D (n, n)`` (destroyed): partial pivoting."""
+    n, w = N.shape
+    for k in range(n):
+        p = k
+        big = abs(D[k, k])
+        for i in range(k + 1, n):
+            if abs(D[i, k]) > big:
+                big = abs(D[i, k])
+                p = i
+        if p != k:
+            for j in range(n):
+                D[k, j], D[p, j] = D[p, j], D[k, j]
+            for j in range(w):
+                N[k, j], N[p, j] = N[p, j], N[k, j]
+        piv = D[k, k]
+        for i in range(k + 1, n):
+            f = D[i, k] / piv
+            if f != 0.0:
+                for j in range(k + 1, n):
+                    D[i, j] -= f * D[k, j]
+                for j in range(w):
+                    N[i, j] -= f * N[k, j]
+    for k in range(n - 1, -1, -1):
+        inv = 1.0 / D[k, k]
+        for j in range(w):
+            N[k, j] *= inv
+        for i in range(k):
+            f = D[i, k]
+            if f != 0.0:
+                for j in range(w):
+                    N[i, j] -= f * N[k, j]
+
+
+@njit(cache=True)
+def zoh_augmented(A, G, dt, b, out):
+    """``out (n, n + m) = [E | H]`` with ``[[E, H], [0, I]] = expm(dt [[A, G], [0, 0]])``.
+
+    ``A (n, n)``, ``G (n, m)``, ``b`` :data:`PADE13`. ``E = exp(dt A)`` and
+    ``H = int_0^dt exp(A s) ds G``: the exact step of ``x' = A x + G w`` for ``w`` held.
+    Non-finite input gives NaN. Method: module docstring.
+    """
+    n, m = G.shape
+    w = n + m
+    finite = True
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(A[i, j])
+            finite = finite and np.isfinite(A[i, j])
+        norm = max(norm, col)
+    for i in range(n):
+        for j in range(m):
+            finite = finite and np.isfinite(G[i, j])
+    if not (finite and np.isfinite(dt)):
+        out[:, :] = np.nan
+        return
+    norm *= dt
+    s = 0
+    if norm > THETA13:
+        s = int(math.ceil(math.log2(norm / THETA13)))
+    h = dt * 0.5**s
+    M = np.empty((n, w))
+    M2 = np.empty((n, w))
+    M4 = np.empty((n, w))
+    M6 = np.empty((n, w))
+    T = np.empty((n, w))
+    U = np.empty((n, w))
+    V = np.empty((n, w))
+    LX = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = h * A[i, j]
+        for j in range(m):
+            M[i, n + j] = h * G[i, j]
+    _times(M, M, 0.0, M2, LX)
+    _times(M2, M2, 0.0, M4, LX)
+    _times(M4, M2, 0.0, M6, LX)
+    # U = M (M6 (b13 M6 + b11 M4 + b9 M2) + b7 M6 + b5 M4 + b3 M2 + b1 I)
+    _even(T, False, M6, M4, M2, b[13], b[11], b[9], 0.0)
+    _times(M6, T, 0.0, V, LX)
+    _even(V, True, M6, M4, M2, b[7], b[5], b[3], b[1])
+    _times(M, V, b[1], U, LX)
+    # V = M6 (b12 M6 + b10 M4 + b8 M2) + b6 M6 + b4 M4 + b2 M2 + b0 I
+    _even(T, False, M6, M4, M2, b[12], b[10], b[8], 0.0)
+    _times(M6, T, 0.0, V, LX)
+    _even(V, True, M6, M4, M2, b[6], b[4], b[2], b[0])
+    # r = (V - U)^-1 (V + U); both have b0 I in the corner, so its blocks are
+    # X = D_X^-1 N_X and Y = D_X^-1 (N_Y - D_Y)
+    for i in range(n):
+        for j in range(w):
+            T[i, j] = V[i, j] - U[i, j]  # D
+            U[i, j] = V[i, j] + U[i, j]  # N
+        for j in range(n, w):
+            U[i, j] -= T[i, j]
+    LX[:, :] = T[:, :n]
+    _solve_left(LX, U)
+    for _ in range(s):  # [[X, Y], [0, I]]^2 = [[X^2, X Y + Y], [0, I]]
+        _times(U, U, 1.0, T, LX)
+        U, T = T, U
+    out[:, :] = U
+
+
+# ----------------------------------------------------------------------------------------
+@njit(cache=True)
+def _cholesky(S, L):
+    """Lower Cholesky factor of the symmetric positive definite ``S`` into ``L``; False if not SPD."""
+    n = S.shape[0]
+    for j in range(n):
+        acc = S[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not acc > 0.0:
+            return False
+        L[j, j] = math.sqrt(acc)
+        for i in range(j + 1, n):
+            acc = S[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _cho_solve(L, v, out):
+    """``out = S^-1 v`` with ``S = L L'``."""
+    n = L.shape[0]
+    for i in range(n):
+        acc = v[i]
+        for k in range(i):
+            acc -= L[i, k] * out[k]
+        out[i] = acc / L[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = out[i]
+        for k in range(i + 1, n):
+            acc -= L[k, i] * out[k]
+        out[i] = acc / L[i, i]
+
+
+@njit(cache=True)
+def _mahalanobis(L, v, tmp):
+    """``v' S^-1 v`` with ``S = L L'``."""
+    n = L.shape[0]
+    total = 0.0
+    for i in range(n):
+        acc = v[i]
+        for k in range(i):
+            acc -= L[i, k] * tmp[k]
+        tmp[i] = acc / L[i, i]
+        total += tmp[i] * tmp[i]
+    return total
+
+
+@njit(cache=True)
+def _predict(A, B, c, F, u, dt, b, z, P, W):
+    """``z, P`` one step ahead: ``z+ = Phi z + cst``, ``P+ = Phi P Phi' + W`` with
+    ``Phi = [[E, Gamma], [0, I]]`` from :func:`zoh_augmented` of ``[A, F, B u + c]``."""
+    nx, nd = F.shape
+    nz = nx + nd
+    G = np.empty((nx, nd + 1))
+    for i in range(nx):
+        for j in range(nd):
+            G[i, j] = F[i, j]
+        acc = c[i]
+        for j in range(u.shape[0]):
+            acc += B[i, j] * u[j]
+        G[i, nd] = acc
+    Phi = np.empty((nx, nz + 1))  # [E | Gamma | the step of the constant]: the rows of x
+    zoh_augmented(A, G, dt, b, Phi)
+    x_next = np.empty(nx)
+    for i in range(nx):
+        acc = Phi[i, nz]
+        for j in range(nz):
+            acc += Phi[i, j] * z[j]
+        x_next[i] = acc
+    z[:nx] = x_next
+    # P+ = [[L Phi_x', L_d], [L_d', P_dd]] + W with L = Phi_x P (nx, nz), by BLAS
+    Phi_x = np.ascontiguousarray(Phi[:, :nz])
+    Lx = np.dot(Phi_x, P)
+    P[:nx, :nx] = np.dot(Lx, Phi_x.T)
+    P[:nx, nx:] = Lx[:, nx:]
+    P[nx:, :nx] = Lx[:, nx:].T
+    for i in range(nz):
+        for j in range(nz):
+            P[i, j] += W[i, j]
+    for i in range(nx):  # symmetric to rounding: make it exactly so
+        for j in range(i):
+            P[j, i] = P[i, j]
+
+
+@njit(cache=True)
+def kalman_step(A, B, c, F, u, dt, b, predict, z, P, W, measured, V, y, d_max, P0_dd, nis_limit, jump_reset,
+                window, counters, gain):
+    """One filter step, in place: :data:`STEPPED`, :data:`JUMPED` (a jump of the disturbance
+    was detected and its estimate restarted) or :data:`NOT_DEFINITE` (the innovation
+    covariance is not positive definite: a non-finite covariance; ``z`` is left predicted).
+
+    Parameters
+    ----------
+    A (nx, nx), B (nx, nu), c (nx,), F (nx, nd), u (nu,)
+        The linearization at ``z[:nx]`` (``x' = A x + B u + c + F d``) and the input
+        held over the step; used when ``predict`` (else they may be empty).
+    dt : float
+    b : (14,) array
+        :data:`PADE13`.
+    predict : bool
+        Predict before correcting (False: correct only, a delayed filter's first steps).
+    z : (nz,) array; P : (nz, nz) array
+        Estimate and covariance, ``nz = nx + nd``; overwritten.
+    W : (nz, nz) array; V : (ny, ny) array
+        Process and measurement noise covariances.
+    measured : (ny,) int array
+        The measured state indices (all ``< nx``).
+    y : (ny,) array
+    d_max, P0_dd : (nd,) arrays
+        The disturbance bound and the disturbance's initial variances (its restart).
+    nis_limit : float
+        Chi-square level of the change test (``inf``: no test).
+    jump_reset : bool
+        On a jump, restart the disturbance estimate from zero (else only its covariance).
+    window : (n_window, ny) array; counters : (3,) int array
+        The last innovations (a ring) and ``[filled, next slot, consecutive surprises]``.
+    gain : (nz, ny) array
+        Receives the Kalman gain.
+
+    The method is that of ``KalmanEstimator._predict`` and ``._correct`` (NumPy).
+    """
+    nz, nd = z.shape[0], d_max.shape[0]
+    nx = nz - nd
+    ny = measured.shape[0]
+    if predict:
+        _predict(A, B, c, F, u, dt, b, z, P, W)
+    S = np.empty((ny, ny))
+    for a in range(ny):
+        for k in range(ny):
+            S[a, k] = P[measured[a], measured[k]] + V[a, k]
+    Ls = np.empty((ny, ny))
+    if not _cholesky(S, Ls):
+        return NOT_DEFINITE
+    nu = np.empty(ny)
+    for a in range(ny):
+        nu[a] = y[a] - z[measured[a]]
+    tmp = np.empty(ny)
+    jumped = False
+    if nd > 0 and np.isfinite(nis_limit):
+        n_window = window.shape[0]
+        counters[2] = counters[2] + 1 if _mahalanobis(Ls, nu, tmp) > nis_limit else 0
+        window[counters[1]] = nu
+        counters[1] = (counters[1] + 1) % n_window
+        counters[0] = min(counters[0] + 1, n_window)
+        biased = False
+        if counters[0] == n_window:
+            mean = np.zeros(ny)
+            for r in range(n_window):
+                for a in range(ny):
+                    mean[a] += window[r, a] / n_window
+            biased = n_window * _mahalanobis(Ls, mean, tmp) > nis_limit
+        if counters[2] >= 2 or biased:
+            # P's disturbance rows restart (S, the measured states' block, is unchanged)
+            for i in range(nz):
+                for j in range(nx, nz):
+                    P[i, j] = 0.0
+                    P[j, i] = 0.0
+            for j in range(nd):
+                P[nx + j, nx + j] = P0_dd[j]
+                if jump_reset:
+                    z[nx + j] = 0.0
+            counters[:] = 0
+            jumped = True
+    # K = P C' S^-1; z += K nu; P -= K (P C')'
+    PCt = np.empty((nz, ny))
+    for i in range(nz):
+        for a in range(ny):
+            PCt[i, a] = P[i, measured[a]]
+    for i in range(nz):
+        _cho_solve(Ls, PCt[i], gain[i])
+        acc = 0.0
+        for a in range(ny):
+            acc += gain[i, a] * nu[a]
+        z[i] += acc
+    for i in range(nz):
+        for j in range(i + 1):
+            acc = 0.0
+            for a in range(ny):
+                acc += gain[i, a] * PCt[j, a]
+            P[i, j] -= acc
+            if j != i:
+                P[j, i] = P[i, j]
+    for j in range(nd):
+        z[nx + j] = min(max(z[nx + j], -d_max[j]), d_max[j])
+    return JUMPED if jumped else STEPPED
