@@ -4,8 +4,8 @@ A control step of the filter is one call of :func:`kalman_step`: the exact
 discretization of the augmented model, the prediction of the estimate and its
 covariance, the chi-square change detection and the correction. In NumPy the same
 step is some forty small array calls, each costing more in Python than in arithmetic
-(on the 7-joint chain, 0.14 ms in the control loop against a Coupled-Torque QP step of
-0.27 ms; this call and its Python wrapper, 0.05 ms). The NumPy path of the estimator
+(on the 7-joint chain, 0.16 ms in the control loop against a Coupled-Torque QP step of
+0.30 ms; this call and its Python wrapper, 0.05 ms). The NumPy path of the estimator
 (``KalmanEstimator(..., jit=False)``) is the independent second implementation the
 tests compare this one with.
 

@@ -34,8 +34,8 @@ last step, so the model's factorization there is the controller's (not computed
 again). The rest of a step (the exponential of the augmented model, the prediction of
 the covariance, the change test, the correction) is one compiled call
 (``slmpc.estimation._kalman_kernels``), which takes the exponential by its blocks. On
-the 7-joint chain under a Coupled-Torque QP step of 0.27 ms the filter's update takes
-0.05 ms inside the control loop, against 0.14 ms for the NumPy step
+the 7-joint chain under a Coupled-Torque QP step of 0.30 ms the filter's update takes
+0.05 ms inside the control loop, against 0.16 ms for the NumPy step
 (``benchmarks/bench_offset_free.py``, section ``overhead``). ``jit=False`` runs the
 NumPy step, the independent implementation the compiled one is tested against.
 """
