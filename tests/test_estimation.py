@@ -423,3 +423,27 @@ def test_coupled_torque_filter_is_offset_free_where_coupled_torque_holds():
     lumped.partition = (JointBlock("all", (0, 1, 2, 3), (0, 1)),)  # both joints in one block
     with pytest.raises(ParameterError, match=r"joint block 'all' owns 2 joint angles"):
         CoupledTorqueKalman(lumped, 0.02)
+
+
+@pytest.mark.parametrize("make", [lambda: slmpc.robots.two_link(),
+                                  lambda: slmpc.robots.inner_pd(slmpc.robots.planar_chain(4), kp=5.0, kd=1.0),
+                                  lambda: slmpc.robots.load("king_louie_arm", joints=2),
+                                  lambda: slmpc.robots.planar_chain(3, tau_max=5.0)])
+def test_offset_free_target_from_the_cached_sensitivity_is_the_models_equilibrium(make):
+    """OCP.target solves the equilibrium under d once per goal (u_0 + S d, clipped)
+    where the model says it is linear in d; the model's own equilibrium is the oracle,
+    including where the bounds clip it."""
+    from slmpc.problem import OCP
+
+    model = make()
+    ocp = OCP.create(model, linearization="fixed_state")
+    data = ocp.create_data()
+    rng = np.random.default_rng(4)
+    n = model.position_indices.size
+    for _ in range(4):
+        x_goal = model.goal_state(0.5 * rng.standard_normal(n))
+        for d in (2.0 * rng.standard_normal(n), 50.0 * rng.standard_normal(n)):
+            x_t, u_t = ocp.target(data, x_goal, d)
+            x_e, u_e = model.equilibrium(x_goal, d)
+            np.testing.assert_allclose(u_t, np.clip(u_e, ocp.u_min, ocp.u_max), atol=1e-12)
+            np.testing.assert_allclose(x_t, x_e, atol=1e-12)

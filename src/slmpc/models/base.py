@@ -287,6 +287,23 @@ class Model(ABC):
         du, *_ = np.linalg.lstsq(B, -F @ np.asarray(d, dtype=float), rcond=None)
         return x_goal, self.clip_input(u + du)
 
+    def equilibrium_sensitivity(self, x_goal) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(u_0 (nu,), S (nu, n))`` with :meth:`equilibrium` ``(x_goal, d) = (x_goal,
+        clip(u_0 + S d))`` for every ``d``, or ``None`` where the equilibrium is not of
+        that form (models whose other states move with ``d``). Offset-free MPC computes
+        it once per goal instead of solving the equilibrium every step. Default: the
+        least-squares ``S = -B^+ F`` of :meth:`equilibrium`'s default form; ``None``
+        for a model that overrides :meth:`equilibrium` without overriding this."""
+        if type(self).equilibrium is not Model.equilibrium:
+            return None
+        x_goal = np.asarray(x_goal, dtype=float)
+        F = self.joint_force_input(x_goal)
+        if F is None:
+            return None
+        _, B, _ = self.factorized(x_goal)
+        S, *_ = np.linalg.lstsq(B, -F, rcond=None)
+        return np.asarray(self.equilibrium_input(x_goal), dtype=float), S
+
     def clip_input(self, u: np.ndarray) -> np.ndarray:
         """``u`` clipped to the model's input bounds."""
         return np.clip(u, self.u_min, self.u_max)

@@ -169,6 +169,10 @@ class InnerPD(Model):
             self.equilibrium_input(x_goal) - np.asarray(d, dtype=float) / self.kp)
         return x_goal, u
 
+    def equilibrium_sensitivity(self, x_goal):
+        """``(equilibrium_input(x_goal), -K_p^-1)``: :meth:`equilibrium` is linear in ``d``."""
+        return np.asarray(self.equilibrium_input(x_goal), dtype=float), -np.diag(1.0 / self.kp)
+
     def rest_input(self, x=None):
         """The current joint angles as the command: the PD then only brakes
         (``tau = -K_d q' + g_hat(q)``) and the arm comes to rest where it is;

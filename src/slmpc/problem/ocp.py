@@ -282,6 +282,15 @@ class OCP:
         goal and its cached equilibrium input. Clipped to the bounds."""
         if disturbance is None:
             return x_goal, self.goal_input(data, x_goal)
+        key = np.asarray(x_goal, dtype=float).tobytes()
+        if data.sensitivity is None or data.sensitivity[0] != key:
+            data.sensitivity = (key, self.model.equilibrium_sensitivity(x_goal))
+        linear = data.sensitivity[1]
+        if linear is not None:  # the equilibrium is linear in d: no solve per step
+            u_0, S = linear
+            u_t = np.clip(np.clip(u_0 + S @ disturbance, self.model.u_min, self.model.u_max), self.u_min, self.u_max)
+            require_finite("the model's equilibrium under the disturbance", u_target=u_t)
+            return np.asarray(x_goal, dtype=float), u_t
         x_t, u_t = self.model.equilibrium(x_goal, disturbance)
         u_t = np.clip(np.asarray(u_t, dtype=float), self.u_min, self.u_max)
         require_finite("the model's equilibrium under the disturbance", x_target=x_t, u_target=u_t)
@@ -522,6 +531,10 @@ class OCPData:
         on the grid ``t = i dt`` (:meth:`OCP.reference_window`).
     terminal_cache : tuple or None
         ``(x_goal, Q_f, Q_f by blocks)`` under ``terminal="lqr"`` (:meth:`OCP.terminal_weight`).
+    sensitivity : tuple or None
+        ``(goal key, (u_0, S) or None)``: the goal's equilibrium input and its
+        sensitivity to a joint disturbance (:meth:`Model.equilibrium_sensitivity
+        <slmpc.models.base.Model.equilibrium_sensitivity>`), for offset-free targets.
     state_limits, full_limits : StateLimits or None
         The joint limits in the block layout, and on the full state (one block: the
         nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
@@ -540,6 +553,7 @@ class OCPData:
     step_model: tuple | None = None
     reference_cache: tuple | None = None
     terminal_cache: tuple | None = None
+    sensitivity: tuple | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
 
