@@ -312,6 +312,8 @@ class TwoLink(PlanarChain):
         cos2 = np.cos(q[..., 1])
         d11 = m1 * c1**2 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * cos2) + i1 + i2
         d12 = m2 * (c2**2 + l1 * c2 * cos2) + i2
+        if q.ndim == 1:  # one state (every control step): no stacking of 0-d arrays
+            return np.array([[d11, d12], [d12, m2 * c2**2 + i2]])
         d22 = np.broadcast_to(m2 * c2**2 + i2, d11.shape)
         return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
 
@@ -321,6 +323,8 @@ class TwoLink(PlanarChain):
         c11 = -h * qd[..., 1]
         c12 = -h * (qd[..., 0] + qd[..., 1])
         c21 = h * qd[..., 0]
+        if q.ndim == 1 and qd.ndim == 1:
+            return np.array([[c11, c12], [c21, 0.0]])
         c22 = np.zeros_like(c11)
         return np.stack([np.stack([c11, c12], -1), np.stack([c21, c22], -1)], -2)
 
@@ -329,6 +333,8 @@ class TwoLink(PlanarChain):
         (m1, m2), (l1, _), (c1, c2) = self.m, self.l, self.lc
         g2 = m2 * c2 * self.g * np.cos(q[..., 0] + q[..., 1])
         g1 = (m1 * c1 + m2 * l1) * self.g * np.cos(q[..., 0]) + g2
+        if q.ndim == 1:
+            return np.array([g1, g2])
         return np.stack([g1, g2], -1)
 
 
