@@ -47,7 +47,7 @@ nitpick_ignore_regex = [
     # base classes autodoc lists: the standard library's (no intersphinx offline) and
     # private mixins of slmpc
     ("py:class", r"(abc|enum|typing|collections|dataclasses)\..*"),
-    ("py:class", r"slmpc(\.\w+)*\._\w+"),
+    ("py:class", r"slmpc(\.\w+)*\._\w+(\.\w+)*"),
     # types named in numpydoc "Parameters" / "Returns" lines and signatures outside slmpc:
     # there is no intersphinx (the build runs offline), so these are plain text
     ("py:.*", r"(numpy|np|scipy|matplotlib|optuna|dask|distributed|mujoco|pinocchio|casadi|pandas|typer|rich)"

@@ -541,7 +541,8 @@ def joint_goal(model, ee_goal, frame: str, q_near=None, orientation=None, seed: 
     return solver.solve(ee_goal, orientation=orientation, q_near=q_near, seed=seed).q
 
 
-__all__ = ["IKResult", "InverseKinematics", "forward", "frame_index", "frame_jacobian", "joint_goal", "urdf_arm"]
+__all__ = ["PLANES", "IKResult", "InverseKinematics", "circle_reference", "forward", "frame_index", "frame_jacobian",
+           "joint_goal", "task_reference", "urdf_arm"]
 
 
 #: largest joint step [rad] between consecutive samples of a task-space path before

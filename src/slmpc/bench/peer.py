@@ -464,7 +464,7 @@ def run(quick: bool = False, duration: float | None = None, out: str | Path | No
         compiler, about 30 s of compiling); default: in the zig-zag task's full run
         when ``cc`` is on the path.
     task_name : str
-        A key of :data:`TASKS`.
+        A key of ``TASKS``.
     acados_full : bool
         Also run acados with full condensing (``FULL_CONDENSING_HPIPM``).
     """

@@ -120,7 +120,7 @@ def install_acados(target: str | Path | None = None) -> Path:
     Parameters
     ----------
     target : path, optional
-        Default :func:`default_package_dir`.
+        Default :func:`~slmpc.peers.acados_rti.default_package_dir`.
 
     Returns
     -------
@@ -143,7 +143,7 @@ def import_acados():
 
     Looked for, in order: the ``acados`` package of ``comma-deps-acados`` (installed
     normally, or by :func:`install_acados` into ``$SLMPC_ACADOS_PACKAGE`` or
-    :func:`default_package_dir`), then an upstream ``acados_template`` (whose
+    :func:`~slmpc.peers.acados_rti.default_package_dir`), then an upstream ``acados_template`` (whose
     ``ACADOS_SOURCE_DIR`` and library path the user has set). For the wheel it sets
     ``ACADOS_SOURCE_DIR``, ``ACADOS_PYTHON_INTERFACE_PATH`` and ``TERA_PATH`` (read by
     ``acados_template`` when it generates code) and loads BLASFEO, HPIPM and qpOASES
@@ -388,7 +388,7 @@ class AcadosRTI(PeerInputs):
     timings : list of dict
         One per step: ``prepare`` and ``feedback`` (wall clock) and acados's own
         timers after each phase (``prepare_time_lin``, ``feedback_time_qp``, ...; see
-        :data:`TIMERS`), seconds.
+        ``TIMERS``), seconds.
     last_result : SolveResult or None
         The last step's plan: ``u (H, nu)``, ``x_pred (H + 1, nx)``.
     build_time : float
@@ -695,4 +695,4 @@ class AcadosRTI(PeerInputs):
 
 
 __all__ = ["ACADOS_PACKAGE", "ACADOS_PACKAGE_VERSION", "QP_SOLVERS", "AcadosRTI", "acados_residual", "chain_rnea",
-           "import_acados", "install_acados"]
+           "default_package_dir", "import_acados", "install_acados"]

@@ -3,7 +3,7 @@
 :class:`OCP` is the description: the model, the step ``dt``, the horizon and its
 segments, the weights of eq. (3.7), the input bounds, and how each step's model is
 made (linearization, discretization, integrator), and the joint limits on the
-predicted states (:mod:`.limits`). It validates itself once and
+predicted states (:mod:`slmpc.problem.limits`). It validates itself once and
 nothing mutates it (its arrays are read-only). What a step needs that does not change
 between steps (the joint partition's block layout, each block's share of the weights
 and bounds, the warm start's shift) is made once by :meth:`OCP.create_data`, the

@@ -93,13 +93,13 @@ class StepProblem:
     @property
     def x_refs(self) -> np.ndarray:
         """``(J, K, ns)``: the goal of each prediction step, ``K = H + 1`` along a
-        reference (:attr:`x_path`), ``K = 1`` for a fixed goal."""
+        reference (``x_path``), ``K = 1`` for a fixed goal."""
         return np.asarray(self.x_path if self.x_path is not None else np.asarray(self.x_ref)[..., None, :])
 
     @property
     def u_refs(self) -> np.ndarray:
         """``(J, K, nb)``: the input reference of each step, ``K = H`` along a
-        reference (:attr:`u_path`), ``K = 1`` otherwise."""
+        reference (``u_path``), ``K = 1`` otherwise."""
         return np.asarray(self.u_path if self.u_path is not None else np.asarray(self.u_ref)[..., None, :])
 
     @property

@@ -24,8 +24,8 @@ row, never a variable; each block's objective is scaled to ``max|P| = 1`` and ea
 unit norm (its slack's cost scaled with it, which keeps the penalty). It stops when the
 dual residual, the primal residual and the complementarity gap of every block are below
 ``eps`` times their scale (the solver's batched-backend tolerance, at least
-:data:`IPM_MIN_EPS`), usually in 10 to 30 iterations, with the exact multipliers. The
-compiled kernel (:mod:`slmpc.solvers._ipm_kernels`, ``QPSolver(jit=None)``, the default)
+``IPM_MIN_EPS``), usually in 10 to 30 iterations, with the exact multipliers. The
+compiled kernel (``slmpc.solvers._ipm_kernels``, ``QPSolver(jit=None)``, the default)
 runs the blocks one after the other and skips each row's zero tail; :func:`interior_point`
 is its NumPy reference (``jit=False``).
 
@@ -274,7 +274,7 @@ def _kernels():
 def run_interior_point(P, q, rows: LimitRows, soft, cost, z0, eps: float, max_iter: int = IPM_MAX_ITER,
                        jit: bool = True) -> InteriorPointResult:
     """:func:`interior_point` on ``rows``, compiled (``jit``, the default: the kernel of
-    :mod:`slmpc.solvers._ipm_kernels`, which skips each row's zero tail) or by the NumPy
+    ``slmpc.solvers._ipm_kernels``, which skips each row's zero tail) or by the NumPy
     reference."""
     if not jit:
         return interior_point(P, q, rows.C, rows.d, soft, cost, z0, eps, max_iter)
