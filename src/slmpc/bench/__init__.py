@@ -5,7 +5,10 @@
 - :mod:`.ga`: the compiled GA against the NumPy reference, GFLOP/s, parallel speed-up;
 - :mod:`.qp`: the exact QP solver's step time and the GA's gap to it;
 - :mod:`.peer`: every controller against a CasADi + IPOPT nonlinear MPC (the ``bench``
-  extra).
+  extra), and on the 7-joint chain against acados SQP-RTI and a Taylor-LTV + OSQP MPC;
+- :mod:`.qp_backends`: the step QP by the batched kernel, OSQP, DAQP, PIQP and ProxQP;
+- :mod:`.step_breakdown`, :mod:`.step_scaling`: where a whole QP step's time goes, and
+  how it grows with the number of joints.
 
 Results are JSON files in :func:`results_dir`. Benchmarks measure; they never assert
 a time.
