@@ -77,3 +77,27 @@ def test_reset_forgets_a_prepared_step():
     ctrl.reset()
     ctrl.feedback(np.zeros(2 * n), goal)
     assert "prepared" not in ctrl.records[-1].message and len(ctrl.records) == 1
+
+
+def test_compiled_sensitivity_of_the_gradient_is_exact():
+    """q(x0') = q(x0) + M (x0' - x0): the compiled segment condensing's M against a
+    second condensing at another start state (q is affine in x0, P does not move)."""
+    import dataclasses
+
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.qp import segment_layout
+
+    from .test_qp import random_problem
+
+    rng = np.random.default_rng(12)
+    for shape in (dict(J=3, ns=3, nb=2, H=9, S=4, pad=True), dict(J=1, ns=4, nb=2, H=12, S=3)):
+        p = random_problem(rng, **shape)
+        m, seg = p.model, segment_layout(p.horizon, p.segments)[0]
+        P, q, _, M = kernels.condense_blocks_sensitivity(m.Ad, m.Bd, m.cd, p.x0, p.x_refs, p.u_refs, p.Q, p.R,
+                                                        p.Q_f, seg, p.segments)
+        dx = rng.standard_normal(p.x0.shape)
+        moved = dataclasses.replace(p, x0=p.x0 + dx)
+        P2, q2, _ = kernels.condense_blocks(m.Ad, m.Bd, m.cd, moved.x0, p.x_refs, p.u_refs, p.Q, p.R, p.Q_f, seg,
+                                            p.segments)
+        np.testing.assert_allclose(q + np.einsum("jnb,jb->jn", M, dx), q2, rtol=1e-11, atol=1e-10)
+        np.testing.assert_array_equal(P, P2)

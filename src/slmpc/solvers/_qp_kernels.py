@@ -51,16 +51,19 @@ def _segment_workspace(seg, segments, ns, nb):
         Lmax = max(Lmax, first[s + 1] - first[s])
     m = ns + nb
     return (first, np.zeros((Lmax + 1, ns, m)), np.zeros((Lmax + 1, ns)), np.zeros((max(Lmax, 1), ns, m)),
-            np.zeros((Lmax + 1, m, m)), np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m), np.empty(ns))
+            np.zeros((Lmax + 1, m, m)), np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m), np.empty(ns),
+            np.empty((ns, ns)), np.empty((ns, ns)), np.empty((m, ns)))
 
 
 @njit(cache=True)
-def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws):
+def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, Mj):
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
     ``x_ref`` is ``(1, ns)`` (a fixed goal) or ``(H + 1, ns)`` (a reference per
     prediction step); ``u_ref`` is ``(1, nb)`` or ``(H, nb)``. ``Q``, ``R`` and
-    ``Q_f`` are symmetric.
+    ``Q_f`` are symmetric. With ``Mj`` of shape ``(n, ns)`` (zeroed by the caller; shape
+    ``(0, ns)`` skips it) also fills the gradient's sensitivity to the start state,
+    ``q(x0') = q(x0) + Mj (x0' - x0)``, by carrying ``d x_b / d x0`` along.
 
     The input is constant on each segment, so the recursion runs over segments, not
     steps: inside a segment of ``L`` steps that starts at ``x_b`` with input ``u``,
@@ -78,7 +81,8 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     S = n // nb
     m = ns + nb
     moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
-    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e = ws  # t = [f_b; 0], Mt = My t + lin
+    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e, Ab, An, MA = ws  # t = [f_b; 0], Mt = My t + lin
+    sens = Mj.shape[0] > 0  # Ab = d x_b / d x0, MA = d Mt / d x0
     Lmax = Phi.shape[0] - 1
     # Phi_i, d_i for i = 0 .. Lmax, Q Phi_i, and the cumulative M_L
     Phi[0] = 0.0
@@ -115,6 +119,10 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             d[i + 1, a] = acc
     for a in range(ns):
         xf[a] = x0[a]
+    if sens:
+        for a in range(ns):
+            for b in range(ns):
+                Ab[a, b] = 1.0 if a == b else 0.0
     G[:, :] = 0.0
     const = 0.0
     for s in range(S):
@@ -161,6 +169,22 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             Mt[r] = acc  # My t + lin
         for a in range(ns):
             const += t[a] * (Mt[a] + lin[a])  # t'My t + 2 t'lin
+        if sens:
+            for r in range(m):
+                for b in range(ns):
+                    acc = 0.0
+                    for a in range(ns):
+                        acc += My[r, a] * Ab[a, b]
+                    MA[r, b] = acc
+            for a in range(ns):
+                for col in range(ncol):
+                    g2 = 2.0 * G[a, col]
+                    if g2 != 0.0:
+                        for b in range(ns):
+                            Mj[col, b] += g2 * MA[a, b]
+            for a in range(nb):
+                for b in range(ns):
+                    Mj[off + a, b] += 2.0 * MA[ns + a, b]
         # WG = Mxx G (ns x ncol); P += 2 G' Mxx G (upper), 2 G' Mxu at the segment's columns
         for a in range(ns):
             for col in range(ncol):
@@ -203,6 +227,16 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             xf[a] = xn[a]
             for col in range(off + nb):
                 G[a, col] = Gn[a, col]
+        if sens:  # Ab <- A^L Ab
+            for a in range(ns):
+                for b in range(ns):
+                    acc = 0.0
+                    for k in range(ns):
+                        acc += Phi[L, a, k] * Ab[k, b]
+                    An[a, b] = acc
+            for a in range(ns):
+                for b in range(ns):
+                    Ab[a, b] = An[a, b]
     # terminal cost on x_H = G z + f
     kx = H if moving_x else 0
     for a in range(ns):
@@ -229,6 +263,19 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
                 g2 = 2.0 * gac
                 for col2 in range(col, n):
                     Pj[col, col2] += g2 * WG[a, col2]
+    if sens:  # M += 2 G' Q_f Ab
+        for a in range(ns):
+            for b in range(ns):
+                acc = 0.0
+                for k in range(ns):
+                    acc += Q_f[a, k] * Ab[k, b]
+                An[a, b] = acc
+        for a in range(ns):
+            for col in range(n):
+                g2 = 2.0 * G[a, col]
+                if g2 != 0.0:
+                    for b in range(ns):
+                        Mj[col, b] += g2 * An[a, b]
     for col in range(n):
         for col2 in range(col + 1, n):
             Pj[col2, col] = Pj[col, col2]
@@ -458,6 +505,23 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
 # ----------------------------------------------------------------------------------------
 # batched over blocks
 @njit(cache=True)
+def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensitivity):
+    J, ns, nb = Bd.shape
+    n = segments * nb
+    P = np.zeros((J, n, n))
+    q = np.zeros((J, n))
+    const = np.zeros(J)
+    M = np.zeros((J, n if sensitivity else 0, ns))
+    G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
+    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    ws = _segment_workspace(seg, segments, ns, nb)
+    for j in range(J):
+        const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
+                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws, M[j])
+    return P, q, const, M
+
+
+@njit(cache=True)
 def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     """Condensed QP of every block.
 
@@ -477,18 +541,16 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     P : (J, n, n) array; q : (J, n) array; const : (J,) array
         ``cost(z) = 1/2 z'P z + q'z + const`` with ``n = segments * nb``.
     """
-    J, ns, nb = Bd.shape
-    n = segments * nb
-    P = np.zeros((J, n, n))
-    q = np.zeros((J, n))
-    const = np.zeros(J)
-    G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
-    ws = _segment_workspace(seg, segments, ns, nb)
-    for j in range(J):
-        const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws)
+    P, q, const, _ = _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, False)
     return P, q, const
+
+
+@njit(cache=True)
+def condense_blocks_sensitivity(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
+    """:func:`condense_blocks` and ``M (J, n, ns)``, the gradient's sensitivity to the
+    start state: ``q(x0') = q(x0) + M (x0' - x0)`` (the real-time-iteration split
+    condenses before the measurement and only moves ``q`` with it)."""
+    return _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, True)
 
 
 @njit(cache=True)
@@ -598,6 +660,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
     f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
     ws = _segment_workspace(seg, segments, ns, nb)
+    no_sensitivity = np.zeros((0, ns))
     g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     L = np.empty((n, n))
     free = np.empty(n, dtype=np.int64)
@@ -614,7 +677,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
         Pj[:, :] = 0.0
         qj[:] = 0.0
         _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws)
+                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, no_sensitivity)
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):

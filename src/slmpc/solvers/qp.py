@@ -792,15 +792,22 @@ class PreparedQP:
 
     def __init__(self, problem: LinearProblem, warm, solver: QPSolver):
         self.problem, self.solver = problem, solver
-        cq = condense(problem)
-        Ad = problem.model.Ad
-        H = problem.horizon
-        powers = matrix_powers(Ad, H)  # (H + 1, J, ns, ns)
-        G = cq.G  # (J, H + 1, ns, n)
-        WG = np.concatenate([problem.Q[:, None] @ G[:, 1:H], problem.Q_f[:, None] @ G[:, H:]], axis=1)
-        self.M = 2.0 * np.einsum("jkan,kjab->jnb", WG, powers[1:])
-        self.P, self.q, self.x_hat = cq.P, cq.q, problem.x0.copy()
         S = problem.segments
+        self.seg = segment_layout(problem.horizon, S)[0]
+        if solver._use_jit():  # the compiled segment condensing carries dq/dx0 along
+            m = problem.model
+            self.P, self.q, _, self.M = _kernels().condense_blocks_sensitivity(
+                m.Ad, m.Bd, m.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R, problem.Q_f,
+                self.seg, S)
+        else:
+            cq = condense(problem)
+            H = problem.horizon
+            powers = matrix_powers(problem.model.Ad, H)  # (H + 1, J, ns, ns)
+            G = cq.G  # (J, H + 1, ns, n)
+            WG = np.concatenate([problem.Q[:, None] @ G[:, 1:H], problem.Q_f[:, None] @ G[:, H:]], axis=1)
+            self.M = 2.0 * np.einsum("jkan,kjab->jnb", WG, powers[1:])
+            self.P, self.q = cq.P, cq.q
+        self.x_hat = problem.x0.copy()
         self.lo, self.hi = np.tile(problem.lo, (1, S)), np.tile(problem.hi, (1, S))
         z0 = solver._start_point(problem, warm)[0]
         self.z0 = np.clip(z0, self.lo, self.hi)
@@ -812,19 +819,24 @@ class PreparedQP:
         x0 = problem.index.gather_state(x)
         q = self.q + np.einsum("jnb,jb->jn", self.M, x0 - self.x_hat)
         eps = self.solver.tolerances("batched")
+        J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
         if self.solver._use_jit():
-            z, block_iterations, codes, residual = _kernels().box_qp_blocks(self.P, q, self.lo, self.hi, self.z0,
-                                                                             *eps, self.solver.max_iter)
+            kernels = _kernels()
+            z, block_iterations, codes, residual = kernels.box_qp_blocks(self.P, q, self.lo, self.hi, self.z0,
+                                                                         *eps, self.solver.max_iter)
+            Ub = np.clip(z, self.lo, self.hi).reshape(J, S, nb)
+            m = problem.model
+            costs, X = kernels.rollout_blocks(m.Ad, m.Bd, m.cd, x0, problem.x_refs, problem.u_refs, problem.Q,
+                                              problem.R, problem.Q_f, self.seg, Ub)
+            cost, x_pred = float(costs.sum()), problem.index.scatter_state(X, problem.nx)
         else:
             z, block_iterations, codes, residual = box_qp(self.P, q, self.lo, self.hi, self.z0, *eps,
                                                           self.solver.max_iter)
-        J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
-        iterations, status, _, message = _batched_outcome(block_iterations, codes, S * nb)
-        Ub = np.clip(z, self.lo, self.hi).reshape(J, S, nb)
-        from dataclasses import replace
+            Ub = np.clip(z, self.lo, self.hi).reshape(J, S, nb)
+            from dataclasses import replace
 
-        measured = replace(problem, x0=x0)
-        cost, x_pred = measured.predict(Ub)
+            cost, x_pred = replace(problem, x0=x0).predict(Ub)
+        iterations, status, _, message = _batched_outcome(block_iterations, codes, S * nb)
         return SolveResult(u=problem.to_full(Ub), cost=cost, status=status, message=message, iterations=iterations,
                            solve_time=time.perf_counter() - t0, x_pred=x_pred, blocks=Ub,
                            info={"backend": "prepared", "residual": float(residual.max())})
