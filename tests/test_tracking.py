@@ -367,3 +367,28 @@ def test_hil_refuses_a_reference_config_clearly():
 
     with pytest.raises(ConfigError, match="slmpc hil runs a config's fixed goal"):
         load_spec(Path(__file__).resolve().parent.parent / "examples" / "two_link_tracking.toml")
+
+
+def test_the_rti_split_prepares_along_a_reference():
+    """prepare/feedback with a reference: the prepared step is the one of the next time
+    on the reference, and the closed loop tracks as the whole step does."""
+    model = InnerPD(TwoLink(), kp=5.0, kd=1.0)
+    ref = _sine()
+    runs = {}
+    for split in (False, True):
+        mpc = slmpc.MPC(model, linearization="fixed_state", solver="qp", dt=0.02, horizon=25, segments=5,
+                        Q=[100, 100, 10, 10], R=0.01, u_min=-3.14, u_max=3.14, split=split)
+        plant = slmpc.simulation.Plant(model, model.goal_state(ref.positions([0.0])[0]))
+        x, errors, prepared = plant.x.copy(), [], 0
+        for k in range(200):
+            if split:
+                prepared += mpc.prepare(ref)
+                u = mpc.feedback(x, ref)
+            else:
+                u = mpc.step(x, ref)
+            x = plant.step(u, 0.02)
+            errors.append(np.abs(x[:2] - ref.positions([(k + 1) * 0.02])[0]).max())
+        runs[split] = (np.sqrt(np.mean(np.square(errors[100:]))), prepared, mpc.records[-1].message)
+    assert runs[True][1] >= 190 and runs[True][2].endswith("(prepared)")
+    assert runs[True][0] < 0.01
+    assert runs[True][0] == pytest.approx(runs[False][0], rel=0.3)

@@ -419,7 +419,7 @@ class MPC:
         return self._finish(u, result, status, f"{failure}; {used}", t0, t1, x)
 
     # -- the real-time-iteration split ------------------------------------------------------
-    def prepare(self, x_goal) -> bool:
+    def prepare(self, x_goal, t: float | None = None) -> bool:
         """Everything of the next step that does not need its measurement, done now.
 
         Linearizes and discretizes at the state the last plan predicts for the next step
@@ -428,11 +428,21 @@ class MPC:
         with the measured state and solves. Returns whether a step was prepared: the
         exact QP on time-invariant blocks without an estimator or joint limits, with ``split=True``
         (otherwise :meth:`~slmpc.controllers.mpc.MPC.feedback` runs :meth:`~slmpc.controllers.mpc.MPC.step`).
+        With a :class:`~slmpc.reference.Reference`, ``t`` is the next step's time on it
+        (default ``steps * dt``, the time :meth:`step` would use next), and
+        :meth:`feedback` uses the preparation for that reference and time only.
         """
         self._prepared = None
-        if isinstance(x_goal, Reference):  # a moving goal: the next step is prepared by step itself
-            return False
-        x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
+        window = None
+        if isinstance(x_goal, Reference):
+            t = self.steps * self.ocp.dt if t is None else float(as_array(t, "t", ()))
+            key = (id(x_goal), t)
+            x_goal, window = self._goal(x_goal, t)
+            if window is False:
+                return False
+        else:
+            x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
+            key = x_goal.tobytes()
         if not self.split or self.estimator is not None or self.solver_name != "qp" or self.last_result is None \
                 or self.last_result.x_pred is None or self.ocp.coupling_iterations or self.ocp.limits != "none":
             return False
@@ -441,11 +451,11 @@ class MPC:
         x_next = np.asarray(self.last_result.x_pred[1], dtype=float)
         try:
             with np.errstate(all="ignore"):
-                problem = self.ocp.transcribe(self.data, x_next, x_goal, self._u_prev)
+                problem = self.ocp.transcribe(self.data, x_next, x_goal, self._u_prev, reference=window)
                 if not isinstance(problem, LinearProblem):
                     return False
                 warm = self.ocp.shift(self.data, self.last_result.blocks)
-                self._prepared = (x_goal.tobytes(), prepare_feedback(problem, warm, self.solver))
+                self._prepared = (key, prepare_feedback(problem, warm, self.solver))
         except NUMERICAL_FAILURES:
             self._prepared = None
         return self._prepared is not None
@@ -459,25 +469,28 @@ class MPC:
         prepared = getattr(self, "_prepared", None)
         self._prepared = None
         if isinstance(x_goal, Reference):
-            return self.step(x, x_goal, t)
-        x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
-        if prepared is None or prepared[0] != x_goal.tobytes():
-            return self.step(x, x_goal)
+            t_now = self.steps * self.ocp.dt if t is None else float(as_array(t, "t", ()))
+            if prepared is None or prepared[0] != (id(x_goal), t_now):
+                return self.step(x, x_goal, t)
+        else:
+            x_goal = as_array(x_goal, "x_goal", (self.ocp.model.nx,))
+            if prepared is None or prepared[0] != x_goal.tobytes():
+                return self.step(x, x_goal)
         t0 = time.perf_counter()
         try:
             x = as_state(x, "x", self.ocp.model.nx)
         except NonFiniteStateError:
-            return self.step(x, x_goal)
+            return self.step(x, x_goal, t)
         with np.errstate(all="ignore"):
             try:
                 result = prepared[1].solve(x)
             except NUMERICAL_FAILURES:
                 result = None
         if result is None or not result.success:
-            return self.step(x, x_goal)
+            return self.step(x, x_goal, t)
         u = np.clip(result.u0, self.ocp.u_min, self.ocp.u_max)
         if not np.isfinite(u).all():
-            return self.step(x, x_goal)
+            return self.step(x, x_goal, t)
         self.last_result = result
         return self._finish(u, result, result.status, result.message + " (prepared)", t0, t0, x)
 
