@@ -161,7 +161,9 @@ def candidates(reach: Reach, quick: bool = False) -> list[Candidate]:
     out = []
     if reach.soft:
         soft = reach.model
-        Q = np.r_[np.full(n, 100.0), np.full(n, 50.0), np.zeros(2 * n)]
+        # velocity weight as on the rigid arms: with 50 (chosen while OSQP's failed steps
+        # held the last command) the exact step's approach creeps, 3.8 s to 0.04 rad
+        Q = np.r_[np.full(n, 100.0), np.full(n, 10.0), np.zeros(2 * n)]
         for sp, sd in PRESSURE_GAINS[grid]:
             out.append(Candidate("PD on pressures", f"s_p={sp:g}, s_d={sd:g}", lambda sp=sp, sd=sd: (
                 soft, PressurePD.from_torque_gains(soft, sp * soft.stiffness, sd * soft.stiffness, dt=PRESSURE_PD_DT)),
