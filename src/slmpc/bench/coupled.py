@@ -8,13 +8,14 @@ Sections:
   soft arm, for ``coupling_iterations`` k = 0 (frozen), 1, 2, 3 and, as references,
   Fixed-State and Taylor QP: final error, closed-loop cost and its ratio to Taylor's,
   the median step time.
-- ``scaling``: the time of one cooperative iteration on planar chains of N = 4 ... 64
-  joints (one step problem each, under the inner PD): the step with k = 1 less the step
-  with k = 0, next to the frozen step itself.
+- ``scaling``: on planar chains of N = 4 ... 64 joints (one step problem each, under
+  the inner PD), the frozen step, the coupled set-up (the full problem condensed once)
+  and one cooperative iteration timed apart from it, with fitted exponents in N.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -94,29 +95,68 @@ def measure_convergence(quick: bool = False, progress=None) -> dict:
 
 
 def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
-    """Time of the frozen step and of one cooperative iteration against N."""
-    from slmpc.solvers import QPSolver
+    """Time of the frozen step, of the coupled set-up and of one cooperative iteration
+    against N, and the fitted exponents.
 
+    The frozen step is the whole QP solve of a step problem (best of ``repeats``). The
+    iterations are timed apart from their set-up (the coupled problem condensed once,
+    shared with Fixed State's): ``cooperate`` with 5 iterations less with 1, over the
+    iterations it ran, best of ``repeats``; the set-up is the condensing of the coupled
+    problem. The exponents are least-squares slopes of ``log time`` against ``log N``.
+    """
+    from slmpc.solvers import QPSolver
+    from slmpc.solvers.cooperative import block_variables, cooperate
+    from slmpc.solvers.qp import _kernels, segment_layout
+
+    kernels = _kernels()
     out = {}
     for n in sizes:
         arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
         model = slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0)
         x = np.concatenate([np.full(n, -0.3), 0.3 * np.ones(n)])
         goal = np.concatenate([np.full(n, 0.2), np.zeros(n)])
-        times = {}
-        for k in (0, 1, 3):
-            ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=0.01, horizon=50, segments=10,
-                             Q=[100.0] * n + [1.0] * n, R=0.01, coupling_iterations=k)
-            solver = QPSolver()
-            best = np.inf
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                solver.solve(ctrl.build_problem(x, goal, ctrl.goal_input(goal)))
-                best = min(best, time.perf_counter() - t0)
-            times[k] = 1e3 * best
-        out[n] = {"frozen_ms": times[0], "k1_ms": times[1], "k3_ms": times[3],
-                  "per_iteration_ms": (times[3] - times[1]) / 2, "coupled_setup_ms": times[1] - times[0]}
-    return out
+        ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=0.01, horizon=50, segments=10,
+                         Q=[100.0] * n + [1.0] * n, R=0.01, coupling_iterations=1)
+        problem = ctrl.build_problem(x, goal, ctrl.goal_input(goal))
+        alone = dataclasses.replace(problem, coupled=None, iterations=0)  # the thesis's frozen step
+        solver = QPSolver()
+        solver.solve(alone)
+        frozen = min(_timed(lambda: solver.solve(alone)) for _ in range(repeats))
+        full, S = problem.coupled, problem.segments
+        m, seg = full.model, segment_layout(full.horizon, S)[0]
+
+        def setup():
+            return kernels.condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
+                                           full.Q_f, seg, S)
+
+        P, q, const = setup()
+        set_up = min(_timed(setup) for _ in range(repeats))
+        lo, hi = np.tile(full.lo, (1, S))[0], np.tile(full.hi, (1, S))[0]
+        var, mask = block_variables(problem.index, S, n)
+
+        def box(Pb, qb, lob, hib, zb):
+            return kernels.box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), 1e-9, 1e-10, 200)[0]
+
+        z0 = np.clip(np.tile(full.u_ref[0], S), lo, hi)
+        runs = {}
+        for k in (1, 5):
+            cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box)
+            runs[k] = min((_timed(lambda k=k: cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box)),
+                           cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box).iterations)
+                          for _ in range(repeats))
+        done = max(runs[5][1] - runs[1][1], 1)
+        out[n] = {"frozen_ms": 1e3 * frozen, "coupled_setup_ms": 1e3 * set_up,
+                  "per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done, "iterations_timed": done}
+    logs = np.log(np.asarray(list(out), dtype=float))
+    slope = {key: float(np.polyfit(logs, np.log([max(out[n][key], 1e-9) for n in out]), 1)[0])
+             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms")}
+    return {"sizes": out, "exponents": slope}
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def run(quick: bool = False, progress=None) -> dict:
@@ -159,8 +199,11 @@ def main(argv=None) -> dict:
     path.write_text(json.dumps(to_jsonable(result), indent=1))
     console = Console()
     print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
+    scaling = result["scaling"]
     scale = [[str(n), f"{r['frozen_ms']:.3f}", f"{r['per_iteration_ms']:.3f}", f"{r['coupled_setup_ms']:.3f}"]
-             for n, r in result["scaling"].items()]
+             for n, r in scaling["sizes"].items()]
+    ex = scaling["exponents"]
+    scale.append(["exponent", f"{ex['frozen_ms']:.2f}", f"{ex['per_iteration_ms']:.2f}", f"{ex['coupled_setup_ms']:.2f}"])
     print_table(console, "Time against N (one step problem, best of repeats)",
                 ("N", "frozen step [ms]", "per iteration [ms]", "coupled set-up [ms]"), scale)
     console.print(f"wrote {path}")
