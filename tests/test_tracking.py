@@ -92,10 +92,19 @@ def test_reference_files_round_trip(tmp_path, suffix):
     (lambda: Reference([0.0, 1.0], [[0.0], [1.0]], interpolation="quintic"), UnknownOptionError, "interpolation"),
     (lambda: Reference.from_function(3.0, duration=1.0), ArgumentTypeError, "callable"),
     (lambda: Reference.load("missing.csv"), ParameterError, "does not exist"),
+    (lambda: Reference.sine(center=[0.0, 0.0], amplitude=[0.1, 0.2, 0.3], frequency=1.0), ShapeError,
+     "amplitude must be a number or one per joint"),
 ])
 def test_bad_references_raise_typed_errors(make, error, match):
     with pytest.raises(error, match=match):
         make()
+
+
+def test_a_malformed_reference_file_is_a_clear_error(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("t,q0\n0.0,0.1\n1.0,oops\n")
+    with pytest.raises(ParameterError, match="not a table of numbers"):
+        Reference.load(path)
 
 
 def test_a_reference_for_other_joints_is_refused():

@@ -110,8 +110,7 @@ class Reference:
         (scalars broadcast), with its exact velocity, on ``[0, duration]`` (default
         ten periods)."""
         c = np.atleast_1d(np.asarray(as_array(center, "center", None), dtype=float))
-        a = np.broadcast_to(np.asarray(as_array(amplitude, "amplitude", None), dtype=float), c.shape)
-        ph = np.broadcast_to(np.asarray(as_array(phase, "phase", None), dtype=float), c.shape)
+        a, ph = (_per_joint(value, name, c.shape) for value, name in ((amplitude, "amplitude"), (phase, "phase")))
         f = positive_float(frequency, "frequency")
         duration = 10.0 / f if duration is None else positive_float(duration, "duration")
         t = np.linspace(0.0, duration, max(int(np.ceil(duration * rate)) + 1, 2))
@@ -143,7 +142,11 @@ class Reference:
         with path.open() as fh:
             header = next((line for line in fh if line.strip() and not line.startswith("#")), "")
         names = [h.strip() for h in header.split(",")]
-        table = np.loadtxt(path, delimiter=",", comments="#", skiprows=1, ndmin=2)
+        try:
+            table = np.loadtxt(path, delimiter=",", comments="#", skiprows=1, ndmin=2)
+        except ValueError as exc:
+            raise ParameterError(f"reference file {str(path)!r} is not a table of numbers under its header: "
+                                 f"{exc}") from None
         if table.shape[1] != len(names) or "t" not in names:
             raise ParameterError(f"reference file {str(path)!r}: the header must name every column, one of them "
                                  f"'t' (got {names} for {table.shape[1]} columns)")
@@ -240,6 +243,15 @@ class Reference:
                 return CubicSpline(self.times, self._q, axis=0, bc_type="clamped")
             return CubicSpline(self.times, self._q, axis=0)
         return None
+
+
+def _per_joint(value, name: str, shape) -> np.ndarray:
+    """``value`` as an array of ``shape`` (a number for every joint), or a ShapeError."""
+    arr = np.asarray(as_array(value, name, None), dtype=float)
+    try:
+        return np.broadcast_to(arr, shape)
+    except ValueError:
+        raise ShapeError(f"{name} must be a number or one per joint ({shape[0]}), got shape {arr.shape}") from None
 
 
 def as_reference(value, name: str = "reference") -> Reference:
