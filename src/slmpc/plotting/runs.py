@@ -41,7 +41,11 @@ def plot_runs(runs: dict, out_dir, inputs: dict | None = None, input_label: str 
         for name in names:
             r = runs[name]
             ax.plot(r.t, r.x[:, r.positions[j]], label=name)
-        ax.axhline(first.x_goal[first.positions[j]], color="k", ls="--", lw=0.8, label="goal" if j == 0 else None)
+        if getattr(first, "x_ref", None) is not None:  # tracking: the reference itself
+            ax.plot(first.t, first.x_ref[: len(first.t), first.positions[j]], color="k", ls="--", lw=0.8,
+                    label="reference" if j == 0 else None)
+        else:
+            ax.axhline(first.x_goal[first.positions[j]], color="k", ls="--", lw=0.8, label="goal" if j == 0 else None)
         ax.set_ylabel(f"q{j + 1} [rad]")
     axes[0, 0].legend(loc="best", fontsize=8)
     axes[-1, 0].set_xlabel("time [s]")
