@@ -134,7 +134,7 @@ class InnerPD(Model):
 
     def factorized(self, x):
         A0, B0, c0 = self.arm.factorized(x)
-        K = np.hstack([np.diag(self.kp), np.diag(self.kd)])
+        K = np.hstack([np.diag(self.kp), np.diag(self.kd)])  # [K_p, K_d]: u enters as K_p u
         A = A0 - B0 @ K
         B = B0 * self.kp
         c = c0 + B0 @ self._g_hat(np.asarray(x, dtype=float)[: self.n])

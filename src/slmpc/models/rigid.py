@@ -218,6 +218,19 @@ class PlanarChain(RigidArm):
     def _theta(self, q):
         return np.cumsum(q, axis=-1)
 
+    def factorized(self, x):
+        """Corrected eq. (2.3) in one compiled call (:mod:`slmpc.models._chain_kernels`);
+        subclasses with their own closed-form matrices (``TwoLink``, ``OneLink``) keep
+        :meth:`RigidArm.factorized`."""
+        if type(self) is not PlanarChain:
+            return super().factorized(x)
+        from ._chain_kernels import chain_factorized
+
+        x = np.asarray(x, dtype=float)
+        n = self.n
+        return chain_factorized(self._M, self._mu, self.inertia, self.friction, self.g,
+                                np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]))
+
     def mass_matrix(self, q):
         th = self._theta(np.asarray(q, dtype=float))
         Dth = self._M * np.cos(th[..., :, None] - th[..., None, :]) + np.diag(self.inertia)

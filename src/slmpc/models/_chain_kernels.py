@@ -1,0 +1,69 @@
+"""Compiled factorization of the planar chain (Numba): the per-step model of eq. (4.1).
+
+:class:`slmpc.models.rigid.PlanarChain` evaluates ``D``, ``C`` and ``g`` in closed form
+through absolute angles, ``X = L^T X_theta L`` with ``L`` the lower-triangular ones; in
+NumPy a step's factorization is some twenty small array operations. Here it is one call:
+the products with ``L`` are suffix sums (``(L^T X L)[i, j] = sum_{a >= i, b >= j}
+X[a, b]``), and ``D`` is inverted once. The NumPy methods stay the reference (the tests
+compare both).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _suffix_sums(X, out):
+    """``out = L^T X L`` (``out[i, j] = sum_{a >= i, b >= j} X[a, b]``)."""
+    n = X.shape[0]
+    for i in range(n - 1, -1, -1):
+        row = 0.0
+        for j in range(n - 1, -1, -1):
+            row += X[i, j]
+            out[i, j] = row + (out[i + 1, j] if i + 1 < n else 0.0)
+
+
+@njit(cache=True)
+def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
+    """``(A (2n, 2n), B (2n, n), c (2n,))`` of ``x' = A x + B u + c`` at ``x = [q, q']``.
+
+    ``A = [[0, I], [0, -D^-1 (C + F_v)]]``, ``B = [[0], [D^-1]]``, ``c = [0; -D^-1 g]``
+    with ``M``, ``mu`` the chain's link-pair coefficients (see ``PlanarChain``).
+    """
+    n = q.shape[0]
+    th = np.cumsum(q)
+    w = np.cumsum(qd)
+    Dth = np.empty((n, n))
+    Cth = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            delta = th[a] - th[b]
+            Dth[a, b] = M[a, b] * np.cos(delta)
+            Cth[a, b] = M[a, b] * np.sin(delta) * w[b]
+        Dth[a, a] += inertia[a]
+    D = np.empty((n, n))
+    C = np.empty((n, n))
+    _suffix_sums(Dth, D)
+    _suffix_sums(Cth, C)
+    g = np.empty(n)
+    acc = 0.0
+    for a in range(n - 1, -1, -1):
+        acc += gravity * mu[a] * np.cos(th[a])
+        g[a] = acc
+    Dinv = np.linalg.inv(D)
+    for a in range(n):
+        C[a, a] += friction[a]
+    A = np.zeros((2 * n, 2 * n))
+    B = np.zeros((2 * n, n))
+    c = np.zeros(2 * n)
+    DC = Dinv @ C
+    Dg = Dinv @ g
+    for i in range(n):
+        A[i, n + i] = 1.0
+        c[n + i] = -Dg[i]
+        for j in range(n):
+            A[n + i, n + j] = -DC[i, j]
+            B[n + i, j] = Dinv[i, j]
+    return A, B, c
