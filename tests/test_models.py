@@ -207,3 +207,20 @@ def test_joint_positions_tip_of_straight_arm():
     arm = slmpc.robots.planar_chain(3, l=[1.0, 0.5, 0.25])
     pts = arm.joint_positions(np.array([np.pi / 2, 0.0, 0.0]))
     np.testing.assert_allclose(pts[-1], [0.0, 1.75], atol=1e-14)
+
+
+def test_compiled_chain_factorization_equals_the_numpy_form():
+    """PlanarChain.factorized (one compiled call) against RigidArm.factorized on the
+    chain's own NumPy D, C and g, and against the dynamics it factorizes."""
+    from slmpc.models.rigid import RigidArm
+
+    rng = np.random.default_rng(21)
+    for n in (1, 3, 7, 12):
+        arm = slmpc.robots.planar_chain(n, m=rng.uniform(0.5, 2.0, n), l=rng.uniform(0.2, 1.0, n), friction=0.2)
+        for _ in range(3):
+            x, u = rng.standard_normal(2 * n), rng.standard_normal(n)
+            A, B, c = arm.factorized(x)
+            A0, B0, c0 = RigidArm.factorized(arm, x)
+            for got, want in ((A, A0), (B, B0), (c, c0)):
+                np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(want).max()))
+            np.testing.assert_allclose(A @ x + B @ u + c, arm.dynamics(x, u), rtol=1e-9, atol=1e-9)
