@@ -219,7 +219,7 @@ class PlanarChain(RigidArm):
         return np.cumsum(q, axis=-1)
 
     def factorized(self, x):
-        """Corrected eq. (2.3) in one compiled call (:mod:`slmpc.models._chain_kernels`);
+        """Corrected eq. (2.3) in one compiled call (``slmpc.models._chain_kernels``);
         subclasses with their own closed-form matrices (``TwoLink``, ``OneLink``) keep
         :meth:`RigidArm.factorized`."""
         if type(self) is not PlanarChain:
