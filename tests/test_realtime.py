@@ -289,8 +289,10 @@ def test_hil_garbage_and_stall_end_safe(tmp_path):
     pytest.importorskip("mujoco")
     from slmpc.realtime.hil import run_hil
 
-    plan = FaultPlan.create(garbage=0.5, stall_at=0.6, stall_for=0.2)
-    result = run_hil(CONFIG, rate=50.0, duration=1.5, solver="qp", faults=plan, timeout=0.05, fifo=None)
+    # the stall is 10 timeouts long, so the robot's ticks see it even when the shared CI
+    # machine deschedules the robot process for a while (0.2 s once went unseen there)
+    plan = FaultPlan.create(garbage=0.5, stall_at=0.6, stall_for=0.5)
+    result = run_hil(CONFIG, rate=50.0, duration=2.0, solver="qp", faults=plan, timeout=0.05, fifo=None)
     outcome = result.outcome()
     assert outcome["bad_applied"] == 0
     assert set(outcome["rejected"]) <= set(REJECT_REASONS) and sum(outcome["rejected"].values()) > 0
