@@ -296,7 +296,7 @@ def test_hil_garbage_and_stall_end_safe(tmp_path):
     outcome = result.outcome()
     assert outcome["bad_applied"] == 0
     assert set(outcome["rejected"]) <= set(REJECT_REASONS) and sum(outcome["rejected"].values()) > 0
-    assert outcome["watchdog_trips"] >= 1 and outcome["recovered"] and outcome["hold_within_timeout"]
+    assert outcome["watchdog_trips"] >= 1 and outcome["recovered"] and outcome["hold_within_timeout"], outcome
     assert result.loop.stats["late"] >= 1
     paths = result.save(tmp_path)
     assert all(p.exists() for p in paths)

@@ -129,18 +129,22 @@ class CommandLink:
 class StallingController:
     """A controller whose step blocks once for ``stall_for`` s at ``at`` (clock time).
 
-    Everything else (``fallback_input``, ``records``, ``model``, ...) is the wrapped
-    controller's.
+    The stall comes at the first step at or after ``at`` that is not the controller's
+    first: a running controller stalls, so the robot has had a command to watch (on a
+    loaded machine the first step can itself come after ``at``). Everything else
+    (``fallback_input``, ``records``, ``model``, ...) is the wrapped controller's.
     """
 
     def __init__(self, controller, at: float, stall_for: float, clock):
         self._inner, self.at, self.stall_for, self.clock = controller, at, stall_for, clock
         self.stalled = 0
+        self.steps = 0
 
     def step(self, x, x_goal):
-        if not self.stalled and self.clock.now() >= self.at:
+        if not self.stalled and self.steps > 0 and self.clock.now() >= self.at:
             self.stalled = 1
             time.sleep(self.stall_for)
+        self.steps += 1
         return self._inner.step(x, x_goal)
 
     def __getattr__(self, name):
