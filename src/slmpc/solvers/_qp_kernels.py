@@ -35,6 +35,30 @@ SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 # ----------------------------------------------------------------------------------------
 # per block
 @njit(cache=True)
+def _product(W, Ab, rows, inner, out):
+    """``out[:rows] = W[:rows, :inner] @ Ab`` (``Ab (inner, ns)``), no views made."""
+    cols = Ab.shape[1]
+    for r in range(rows):
+        for b in range(cols):
+            acc = 0.0
+            for a in range(inner):
+                acc += W[r, a] * Ab[a, b]
+            out[r, b] = acc
+
+
+@njit(cache=True)
+def _add_gradient_sensitivity(Mj, G, X, ncol):
+    """``Mj[:ncol] += 2 G[:, :ncol]' X[:ns]``: a term of ``dq/dx0``."""
+    ns, cols = G.shape[0], X.shape[1]
+    for a in range(ns):
+        for col in range(ncol):
+            g2 = 2.0 * G[a, col]
+            if g2 != 0.0:
+                for b in range(cols):
+                    Mj[col, b] += g2 * X[a, b]
+
+
+@njit(cache=True)
 def _segment_workspace(seg, segments, ns, nb):
     """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
     segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
@@ -170,18 +194,8 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
         for a in range(ns):
             const += t[a] * (Mt[a] + lin[a])  # t'My t + 2 t'lin
         if sens:
-            for r in range(m):
-                for b in range(ns):
-                    acc = 0.0
-                    for a in range(ns):
-                        acc += My[r, a] * Ab[a, b]
-                    MA[r, b] = acc
-            for a in range(ns):
-                for col in range(ncol):
-                    g2 = 2.0 * G[a, col]
-                    if g2 != 0.0:
-                        for b in range(ns):
-                            Mj[col, b] += g2 * MA[a, b]
+            _product(My, Ab, m, ns, MA)
+            _add_gradient_sensitivity(Mj, G, MA, ncol)
             for a in range(nb):
                 for b in range(ns):
                     Mj[off + a, b] += 2.0 * MA[ns + a, b]
@@ -228,12 +242,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             for col in range(off + nb):
                 G[a, col] = Gn[a, col]
         if sens:  # Ab <- A^L Ab
-            for a in range(ns):
-                for b in range(ns):
-                    acc = 0.0
-                    for k in range(ns):
-                        acc += Phi[L, a, k] * Ab[k, b]
-                    An[a, b] = acc
+            _product(Phi[L], Ab, ns, ns, An)
             for a in range(ns):
                 for b in range(ns):
                     Ab[a, b] = An[a, b]
@@ -264,18 +273,8 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
                 for col2 in range(col, n):
                     Pj[col, col2] += g2 * WG[a, col2]
     if sens:  # M += 2 G' Q_f Ab
-        for a in range(ns):
-            for b in range(ns):
-                acc = 0.0
-                for k in range(ns):
-                    acc += Q_f[a, k] * Ab[k, b]
-                An[a, b] = acc
-        for a in range(ns):
-            for col in range(n):
-                g2 = 2.0 * G[a, col]
-                if g2 != 0.0:
-                    for b in range(ns):
-                        Mj[col, b] += g2 * An[a, b]
+        _product(Q_f, Ab, ns, ns, An)
+        _add_gradient_sensitivity(Mj, G, An, n)
     for col in range(n):
         for col2 in range(col + 1, n):
             Pj[col2, col] = Pj[col, col2]
