@@ -53,3 +53,19 @@ def test_fit_exponent_recovers_a_power_law():
     ns = np.array([4, 8, 16, 32])
     assert steps.fit_exponent(ns, 3.0 * ns**2.0) == pytest.approx(2.0)
     assert steps.fit_exponent(ns, 0.5 * ns) == pytest.approx(1.0)
+
+
+def test_offset_free_overhead_section_times_every_filter():
+    """The overhead section on a short run: every variant timed, each filter's own update
+    timed and split from the controller's share, and the filters' jumps recorded."""
+    from slmpc.bench import offset_free
+
+    out = offset_free.measure_overhead(steps=offset_free.OVERHEAD_BLOCK * 3 + 20, rounds=1)
+    for name in offset_free.OVERHEAD_VARIANTS:
+        assert out[name]["median"] > 0 and np.isfinite(out[name]["final_error"])
+    for name in ("offset-free", offset_free.PER_JOINT):
+        v = out[name]
+        assert v["filter_in_step_ms"] > 0
+        assert v["estimator_percent"] == pytest.approx(v["filter_share_percent"] + out["controller_share_percent"])
+        assert "jumps" in v
+    assert any(row[1].endswith(offset_free.PER_JOINT) for row in offset_free.rows({"overhead": out}))

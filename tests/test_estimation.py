@@ -226,6 +226,48 @@ def test_compiled_step_equals_the_numpy_step(case):
     assert saturated == (case == "saturated")  # the bound was reached, and only there
 
 
+@pytest.mark.parametrize("case", ["alone", "in_mpc", "soft"])
+def test_compiled_coupled_torque_filter_equals_its_numpy_twin(case):
+    """The per-joint filters' kernel and their NumPy form, fed the same readings: the same
+    estimates, covariances and jumps at every step, linearizing on their own ("alone",
+    the soft arm's four-state blocks) or predicting with the controller's transcription
+    ("in_mpc", where the constant already holds F d); a contact at 0.6 s is a jump."""
+    from slmpc.estimation import CoupledTorqueKalman
+
+    model = slmpc.robots.load("king_louie_arm") if case == "soft" else inner_pd_arm()
+    n, dt = model.position_indices.size, 0.02
+    compiled, numpy_twin = CoupledTorqueKalman(model, dt), CoupledTorqueKalman(model, dt, jit=False)
+    x0 = model.goal_state(np.zeros(n))
+    goal = model.goal_state(np.linspace(0.3, 0.1, n))
+    contact = (lambda t, x: np.where(np.arange(n) == 0, 3.0, -2.0) * (t > 0.6)) if case != "soft" else None
+    plant = Plant(model, x0, disturbance=contact) if contact else Plant(model, x0)
+    ctrls = [slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=dt, horizon=20, segments=4,
+                       estimator=est) for est in (compiled, numpy_twin)] if case == "in_mpc" else None
+    rng = np.random.default_rng(5)
+    u = None
+    for k in range(100):
+        y = plant.x[model.position_indices] + 1e-3 * rng.standard_normal(n)
+        if ctrls is None:
+            a, b = compiled.update(y, u), numpy_twin.update(y, u)
+            u = model.equilibrium_input(goal) + 0.2 * np.sin(3 * k * dt)
+        else:
+            u, u_twin = (c.step(y, goal) for c in ctrls)
+            a, b = ctrls[0].estimate, ctrls[1].estimate
+            np.testing.assert_allclose(u, u_twin, rtol=1e-8, atol=1e-10)
+        tol = 1e-6 if case == "soft" else 1e-9
+        for name in ("x", "d"):
+            ref = getattr(b, name)
+            np.testing.assert_allclose(getattr(a, name), ref, rtol=tol, atol=tol * (1 + np.abs(ref).max()),
+                                       err_msg=name)
+        np.testing.assert_allclose(compiled.P, numpy_twin.P, rtol=tol, atol=tol * np.abs(numpy_twin.P).max())
+        assert compiled.jumps == numpy_twin.jumps and compiled.restarts == numpy_twin.restarts == 0
+        plant.step(u, dt)
+    if contact:
+        assert compiled.jumps >= 1  # the jump branch was taken
+    with pytest.raises(slmpc.ArgumentTypeError, match=r"jit must be a bool, got int 1"):
+        CoupledTorqueKalman(model, dt, jit=1)
+
+
 def test_compiled_step_refuses_a_covariance_gone_bad():
     est = KalmanEstimator(inner_pd_arm(), 0.02)
     est.update([0.1, 0.2], None)

@@ -34,7 +34,7 @@ import numpy as np
 
 import slmpc
 from slmpc import config
-from slmpc.estimation import KalmanEstimator
+from slmpc.estimation import CoupledTorqueKalman, KalmanEstimator
 from slmpc.simulation import Sensor
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -224,11 +224,14 @@ class _FixedEstimate:
 
 #: the variant that isolates the controller's share (``_FixedEstimate``)
 NO_FILTER = "no filter: true state, fixed d"
+#: the per-joint filters on Coupled Torque's own blocks (``CoupledTorqueKalman``)
+PER_JOINT = "offset-free, per-joint filters"
 #: the variants of the overhead sections: name -> estimator for (model, dt)
 OVERHEAD_VARIANTS = {
     "without estimator": lambda model, dt: None,
     "offset-free": lambda model, dt: KalmanEstimator(model, dt),
     "offset-free, NumPy filter": lambda model, dt: KalmanEstimator(model, dt, jit=False),
+    PER_JOINT: lambda model, dt: CoupledTorqueKalman(model, dt),
     NO_FILTER: lambda model, dt: _FixedEstimate(model, dt, np.full(model.n, 0.05)),
 }
 
@@ -256,7 +259,7 @@ def _overhead_runs(model, goal, x0, variants: dict, steps: int, coupling_iterati
                          coupling_iterations=coupling_iterations)
         if filter_times is not None:
             ctrl.estimator.update = _timed(est.update, filter_times.setdefault(name, []))
-        runs[name] = (ctrl, slmpc.simulation.Plant(model, x0), isinstance(est, KalmanEstimator))
+        runs[name] = (ctrl, slmpc.simulation.Plant(model, x0), isinstance(est, (KalmanEstimator, CoupledTorqueKalman)))
     names = list(runs)
     state = {name: x0.copy() for name in names}
     for start in range(0, steps, OVERHEAD_BLOCK):
@@ -273,6 +276,11 @@ def _overhead_runs(model, goal, x0, variants: dict, steps: int, coupling_iterati
             state[name] = x
     for v in (filter_times or {}).values():
         del v[:WARMUP]
+    for name, (ctrl, _, _) in runs.items():  # how the filters fared: their jumps and restarts
+        est = ctrl.estimator
+        if hasattr(est, "jumps"):
+            times.setdefault("_filter_events", {})[name] = {"jumps": int(est.jumps),
+                                                           "restarts": int(getattr(est, "restarts", 0))}
     return {name: float(np.abs(x[:n] - goal[:n]).max()) for name, x in state.items()}
 
 
@@ -308,13 +316,15 @@ def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int
     for _ in range(rounds):
         final_error = _overhead_runs(model, goal, x0, {k: make(model, DT) for k, make in OVERHEAD_VARIANTS.items()},
                                      steps, coupling_iterations, times)
+    events = times.pop("_filter_events", {})
     base = float(np.median(times["without estimator"]))
     stats = {}
     for name, v in times.items():
         median = float(np.median(v))
         stats[name] = {"median": median, "p99": float(np.percentile(v, 99)), "ratio_median": median / base,
-                       "added_percent": 100 * (median / base - 1), "final_error": final_error[name]}
-    filters = ("offset-free", "offset-free, NumPy filter")
+                       "added_percent": 100 * (median / base - 1), "final_error": final_error[name],
+                       **events.get(name, {})}
+    filters = ("offset-free", "offset-free, NumPy filter", PER_JOINT)
     filter_times: dict = {}
     _overhead_runs(model, goal, x0, {k: OVERHEAD_VARIANTS[k](model, DT) for k in filters}, steps,
                    coupling_iterations, {k: [] for k in filters}, filter_times)
@@ -322,6 +332,11 @@ def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int
         stats[name]["filter_in_step_ms"] = float(np.median(v))
         stats[name]["filter_in_step_p99_ms"] = float(np.percentile(v, 99))
     free = stats["offset-free"]
+    # each filter's share from its own update, timed in the loop, against the plain step: the
+    # whole-step difference also holds how each filter's estimates steer the closed loop
+    for name in filters:
+        stats[name]["filter_share_percent"] = 100 * stats[name]["filter_in_step_ms"] / base
+        stats[name]["estimator_percent"] = stats[name]["filter_share_percent"] + stats[NO_FILTER]["added_percent"]
     return {**stats, "ratio_median": free["ratio_median"], "added_percent": free["added_percent"],
             "coupling_iterations": coupling_iterations,
             "controller_share_percent": stats[NO_FILTER]["added_percent"],
@@ -379,7 +394,11 @@ def rows(result: dict) -> list[list[str]]:
                 if variant == "without estimator" or variant not in r:
                     continue
                 v = r[variant]
-                alone = f"; the filter in the step {v['filter_in_step_ms']:.3f} ms" if "filter_in_step_ms" in v else ""
+                alone = f"; the filter in the step {v['filter_in_step_ms']:.3f} ms " \
+                        f"({v['filter_share_percent']:.1f} %; with the controller's share " \
+                        f"{v['estimator_percent']:.1f} %)" if "filter_in_step_ms" in v else ""
+                if v.get("restarts") or v.get("jumps"):
+                    alone += f"; {v.get('jumps', 0)} jumps, {v.get('restarts', 0)} restarts"
                 table.append([name, f"{what}: {variant}",
                               f"{base['median']:.3f} -> {v['median']:.3f} ms median ({v['added_percent']:+.1f} %), "
                               f"p99 {base['p99']:.3f} -> {v['p99']:.3f} ms{alone}"])

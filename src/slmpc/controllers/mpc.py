@@ -517,7 +517,7 @@ class MPC:
         # use the model's factorization there, it is computed once
         kind = getattr(self.estimator, "linearization", None)
         if kind == "coupled_torque":  # it predicts with the last step's own block model
-            self.estimate = self.estimator.update(y, self._u_prev, self.data.step_model)
+            self.estimate = self.estimator.update(y, self._u_prev, self.data.step_model, self.data.factorization)
         elif kind == "fixed_state" and self.data.factorization is not None:
             self.estimate = self.estimator.update(y, self._u_prev, self.data.factorization)
         else:

@@ -366,3 +366,201 @@ def kalman_step(A, B, c, F, u, dt, b, predict, z, P, W, measured, V, y, d_max, P
     for j in range(nd):
         z[nx + j] = min(max(z[nx + j], -d_max[j]), d_max[j])
     return JUMPED if jumped else STEPPED
+
+
+# ----------------------------------------------------------------------------------------
+# the per-joint filters of CoupledTorqueKalman
+#: relative residual under which a joint force counts as a multiple of the block's input
+PARALLEL_TOLERANCE = 1e-12
+
+
+@njit(cache=True)
+def _multiple_of_input(G, B, inputs):
+    """``alpha`` with ``G = alpha B[:, 0]`` for a block of one input whose continuous input
+    column ``B`` is parallel to its joint force ``G (ns,)`` (a rigid arm's torque; the
+    inner PD's command, ``F = B K_p^-1``), else NaN. ``Gamma = int_0^dt exp(A s) ds G`` is
+    linear in ``G``, so then ``Gamma = alpha Bd[:, 0]``: the controller's own
+    discretization, exactly, and no exponential here."""
+    ns = G.shape[0]
+    if inputs.shape[0] != 1 or inputs[0] < 0:
+        return np.nan
+    bb, gb, gg = 0.0, 0.0, 0.0
+    for a in range(ns):
+        bb += B[a, 0] * B[a, 0]
+        gb += G[a] * B[a, 0]
+        gg += G[a] * G[a]
+    if not bb > 0.0:
+        return np.nan
+    alpha = gb / bb
+    res = 0.0
+    for a in range(ns):
+        r = G[a] - alpha * B[a, 0]
+        res += r * r
+    return alpha if res <= PARALLEL_TOLERANCE**2 * gg else np.nan
+
+
+@njit(cache=True)
+def block_kalman_step(Ad, Bd, cd, A, B, F, u, dt, b, predict, holds_d, states, inputs, z, P, W, slot, V, y, d_max,
+                      P0_dd, nis_limit, surprised, window, counters, x_out):
+    """One step of every joint's filter, in place: the number of joints whose
+    disturbance jump was detected (their estimate restarted), or ``-1`` when an
+    estimate or covariance is not finite afterwards (the caller restarts the filter).
+
+    Parameters
+    ----------
+    Ad (J, ns, ns), Bd (J, ns, nb), cd (J, ns)
+        The blocks' discrete step (the controller's transcription); used when ``predict``.
+    A, B : (J, ns, ns), (J, ns, nb) arrays
+        The blocks' continuous ``A`` and ``B``: with each block's column of the joint
+        force, ``Gamma_j = int_0^dt exp(A_j s) ds F_j`` (``alpha Bd_j`` where
+        ``F_j = alpha B_j``, else by :func:`zoh_augmented`).
+    F : (nx, J) array
+        The joint force input at the estimate (column ``j``: joint ``j``'s).
+    u : (nu,) array
+        The input held over the step.
+    dt : float; b : :data:`PADE13`
+    predict : bool
+        Predict before correcting (False: correct only).
+    holds_d : bool
+        ``cd`` holds ``F d`` at the estimate already (the controller's offset-free
+        transcription): ``d`` enters the mean through it, the covariance through ``Gamma``.
+    states, inputs : (J, ns), (J, nb) int arrays
+        The block layout (-1 = padding).
+    z : (J, ns + 1) array; P, W : (J, ns + 1, ns + 1) arrays
+        Each joint's ``[s_j, d_j]``, its covariance and process noise.
+    slot : (J,) int array
+        The block slot of each joint's measured angle.
+    V : (J,) array
+        The angles' measurement variances.
+    y : (J,) array
+    d_max, P0_dd : (J,) arrays
+        The disturbance bounds and initial variances (a restart's).
+    nis_limit : float
+        Chi-square level of the change test (``inf``: none).
+    surprised : (J,) int array
+        Consecutive steps whose innovation failed the test, per joint.
+    window : (n_window, J) array; counters : (2,) int array
+        The last normalized innovations (a ring) and ``[filled, next slot]``.
+    x_out : (nx,) array
+        Receives the state estimate.
+
+    The method is that of ``CoupledTorqueKalman._predict`` and ``._correct`` (NumPy).
+    """
+    J, ns1 = z.shape
+    ns = ns1 - 1
+    nb = inputs.shape[1]
+    if predict:
+        G = np.empty((ns, 1))
+        EG = np.empty((ns, ns + 1))
+        Gamma = np.empty(ns)
+        Phi = np.zeros((ns1, ns1))
+        T = np.empty((ns1, ns1))
+        for j in range(J):
+            for a in range(ns):
+                i = states[j, a]
+                G[a, 0] = F[i, j] if i >= 0 else 0.0
+            alpha = _multiple_of_input(G[:, 0], B[j], inputs[j])
+            if np.isfinite(alpha):  # the joint force enters as the block's input does
+                for a in range(ns):
+                    Gamma[a] = alpha * Bd[j, a, 0]
+            else:
+                zoh_augmented(A[j], G, dt, b, EG)
+                for a in range(ns):
+                    Gamma[a] = EG[a, ns]
+            d = z[j, ns]
+            s_next = np.empty(ns)
+            for a in range(ns):
+                acc = cd[j, a]
+                for k in range(ns):
+                    acc += Ad[j, a, k] * z[j, k]
+                for k in range(nb):
+                    i = inputs[j, k]
+                    if i >= 0:
+                        acc += Bd[j, a, k] * u[i]
+                if not holds_d:
+                    acc += Gamma[a] * d
+                s_next[a] = acc
+            for a in range(ns):
+                z[j, a] = s_next[a]
+            # P <- Phi P Phi' + W, Phi = [[Ad, Gamma], [0, 1]]
+            for a in range(ns):
+                for k in range(ns):
+                    Phi[a, k] = Ad[j, a, k]
+                Phi[a, ns] = Gamma[a]
+            Phi[ns, ns] = 1.0
+            for a in range(ns1):
+                for k in range(ns1):
+                    acc = 0.0
+                    for m in range(ns1):
+                        acc += Phi[a, m] * P[j, m, k]
+                    T[a, k] = acc
+            for a in range(ns1):
+                for k in range(ns1):
+                    acc = W[j, a, k]
+                    for m in range(ns1):
+                        acc += T[a, m] * Phi[k, m]
+                    P[j, a, k] = acc
+    # the change test: per joint, on the normalized innovation
+    Pm = np.empty((J, ns1))
+    S = np.empty(J)
+    nu = np.empty(J)
+    for j in range(J):
+        m = slot[j]
+        for a in range(ns1):
+            Pm[j, a] = P[j, a, m]
+        S[j] = Pm[j, m] + V[j]
+        nu[j] = y[j] - z[j, m]
+        if not S[j] > 0.0:
+            return -1
+    n_window = window.shape[0]
+    jumps = 0
+    if np.isfinite(nis_limit):
+        for j in range(J):
+            surprised[j] = surprised[j] + 1 if nu[j] * nu[j] / S[j] > nis_limit else 0
+            window[counters[1], j] = nu[j] / math.sqrt(S[j])
+        counters[1] = (counters[1] + 1) % n_window
+        counters[0] = min(counters[0] + 1, n_window)
+        for j in range(J):
+            biased = False
+            if counters[0] == n_window:
+                mean = 0.0
+                for r in range(n_window):
+                    mean += window[r, j]
+                mean /= n_window
+                biased = n_window * mean * mean > nis_limit
+            if surprised[j] >= 2 or biased:
+                for a in range(ns1):
+                    P[j, ns, a] = 0.0
+                    P[j, a, ns] = 0.0
+                P[j, ns, ns] = P0_dd[j]
+                z[j, ns] = 0.0
+                surprised[j] = 0
+                jumps += 1
+        if jumps:
+            counters[0] = 0
+            for j in range(J):
+                m = slot[j]
+                for a in range(ns1):
+                    Pm[j, a] = P[j, a, m]
+                S[j] = Pm[j, m] + V[j]
+    # K = P C' / S; z += K nu; P -= K (P C')', symmetric
+    finite = True
+    for j in range(J):
+        for a in range(ns1):
+            z[j, a] += Pm[j, a] / S[j] * nu[j]
+        for a in range(ns1):
+            for k in range(a + 1):
+                v = 0.5 * ((P[j, a, k] - Pm[j, a] / S[j] * Pm[j, k]) + (P[j, k, a] - Pm[j, k] / S[j] * Pm[j, a]))
+                P[j, a, k] = v
+                P[j, k, a] = v
+                if not np.isfinite(v):
+                    finite = False
+        z[j, ns] = min(max(z[j, ns], -d_max[j]), d_max[j])
+        for a in range(ns1):
+            if not np.isfinite(z[j, a]):
+                finite = False
+        for a in range(ns):
+            i = states[j, a]
+            if i >= 0:
+                x_out[i] = z[j, a]
+    return jumps if finite else -1

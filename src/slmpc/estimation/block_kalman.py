@@ -8,7 +8,10 @@ transcribed at the estimate one step ago) and ``Gamma_j``, the block's response 
 own joint force; each joint measures its own angle. So an estimate costs a few
 ``(J, m, m)`` products and no model evaluation or matrix exponential of the whole arm:
 it is linear in the number of joints, like the controller, and the joints' filters are
-independent. What the frozen coupling gets wrong within a step is what the disturbance
+independent. A step is one compiled call (``_kalman_kernels.block_kalman_step``; the
+NumPy form, ``jit=False``, is its test oracle); where a joint's force enters as its
+input does (rigid arms, the inner PD), ``Gamma_j`` is the controller's own ``Bd_j``
+scaled, with no exponential at all. What the frozen coupling gets wrong within a step is what the disturbance
 estimates absorb; at rest both models agree with the arm, so the offset goes to zero as
 with the full filter (:class:`~slmpc.estimation.KalmanEstimator`, which remains the
 choice for Fixed State and Taylor controllers and for full-state measurements).
@@ -30,13 +33,13 @@ import math
 
 import numpy as np
 
-from .._validate import as_array, checked_keywords, positive_float
+from .._validate import checked_keywords, positive_float
 from ..discretization._expm import expm
 from ..errors import ArgumentTypeError, ParameterError
 from ..linearization import LINEARIZATIONS
 from ..linearization.blocks import partition_blocks
 from ..models.base import Model
-from .kalman import JUMP_WINDOW, NOISE_FLOOR, Estimate, KalmanEstimator
+from .kalman import JUMP_WINDOW, NOISE_FLOOR, Estimate, KalmanEstimator, _measurement
 
 
 class CoupledTorqueKalman:
@@ -50,6 +53,10 @@ class CoupledTorqueKalman:
     dt : float
     noise, process_noise, disturbance_rate, d_max, jump_threshold
         As :class:`~slmpc.estimation.KalmanEstimator` (angles measured).
+    jit : bool
+        Run each step as one compiled kernel (``True``, the default:
+        ``_kalman_kernels.block_kalman_step``), or in NumPy (``False``: the independent
+        second implementation the tests compare it with).
     """
 
     linearization = "coupled_torque"
@@ -58,9 +65,13 @@ class CoupledTorqueKalman:
 
     @checked_keywords
     def __init__(self, model: Model, dt: float, noise=1e-3, process_noise: float = 1.0,
-                 disturbance_rate: float = 1.0, d_max=None, jump_threshold: float | None = 0.999):
+                 disturbance_rate: float = 1.0, d_max=None, jump_threshold: float | None = 0.999,
+                 jit: bool = True):
         if not isinstance(model, Model):
             raise ArgumentTypeError(f"model must be an slmpc Model, got {type(model).__name__}")
+        if not isinstance(jit, (bool, np.bool_)):
+            raise ArgumentTypeError(f"jit must be a bool, got {type(jit).__name__} {jit!r}")
+        self.jit = bool(jit)
         # the full filter's checks and defaults (detectability, d_max, noise, covariances)
         full = KalmanEstimator(model, dt, noise=noise, process_noise=process_noise,
                                disturbance_rate=disturbance_rate, d_max=d_max, jump_threshold=jump_threshold)
@@ -90,6 +101,7 @@ class CoupledTorqueKalman:
         self._W[:, np.arange(ns), np.arange(ns)] = np.where(self.index.states >= 0, w_state[states], 0.0)
         self._W[:, ns, ns] = full.W[-1, -1]
         self._nis_limit = full._nis_limit
+        self._x_out = np.zeros(model.nx)
         self.reset()
 
     def reset(self) -> None:
@@ -97,6 +109,9 @@ class CoupledTorqueKalman:
         self.P: np.ndarray | None = None
         self._surprised = np.zeros(self.nd, dtype=int)
         self._window: list[np.ndarray] = []
+        # the compiled step's ring of normalized innovations and its [filled, next slot]
+        self._ring = np.zeros((JUMP_WINDOW, self.nd))
+        self._counters = np.zeros(2, dtype=np.int64)
         self.jumps = 0
         self.restarts = 0
 
@@ -110,25 +125,40 @@ class CoupledTorqueKalman:
         finite = np.isfinite(self.d_max)
         self.P[:, ns, ns] = np.where(finite, np.where(finite, self.d_max, 1.0) ** 2 / 9.0, 100.0)
         self._P0_dd = self.P[:, ns, ns].copy()
+        self._surprised[:] = 0
+        self._window.clear()
+        self._counters[:] = 0
+        self._x_out[:] = self.index.scatter_state(self.z[:, :-1], self.model.nx)
 
     @property
     def x(self) -> np.ndarray:
-        return self.index.scatter_state(self.z[:, :-1], self.model.nx)
+        """(nx,) array: the state estimate (a copy)."""
+        return self._x_out.copy()
 
-    def _step_model(self, step_model, u: np.ndarray):
-        """``(Ad, Bd, cd, Gamma)`` of the blocks at the present estimate: the controller's
-        transcription when it was made there, else made here."""
-        x = self.x
-        if step_model is not None and np.array_equal(step_model[0], x):
+    def _blocks_at(self, x, step_model, u, factorization=None):
+        """``(lin, Ad, Bd, cd, holds_d, F)`` at the estimate ``x``: the controller's
+        transcription (and its factorization) when it was made there, else made here."""
+        model = self.model
+        key = x.tobytes()  # equal bytes, equal states (cheaper than comparing the arrays)
+        if step_model is not None and step_model[0].tobytes() == key:
             _, lin, Ad, Bd, cd = step_model
             holds_d = True  # the transcription's constant holds F d at the estimate
         else:  # no transcription at this state (a fallback step): linearize here
-            lin = LINEARIZATIONS["coupled_torque"](self.model, x, u, index=self.index)
+            lin = LINEARIZATIONS["coupled_torque"](model, x, u, index=self.index)
             from ..discretization import zoh
 
             Ad, Bd, cd = zoh(lin.A, lin.B, lin.c, self.dt)
             holds_d = False
-        F = self.model.joint_force_input(x)
+        if factorization is not None and factorization[0].tobytes() == key:
+            F = model.joint_force_from(x, factorization[1])
+        else:
+            F = model.joint_force_input(x)
+        return lin, Ad, Bd, cd, holds_d, F
+
+    def _step_model(self, step_model, u: np.ndarray, factorization=None):
+        """``(Ad, Bd, cd, Gamma, holds_d)`` of the blocks at the present estimate."""
+        x = self.x
+        lin, Ad, Bd, cd, holds_d, F = self._blocks_at(x, step_model, u, factorization)
         J, ns = self.index.states.shape
         Fb = np.where(self.index.states >= 0, F[np.maximum(self.index.states, 0), np.arange(J)[:, None]], 0.0)
         aug = np.zeros((J, ns + 1, ns + 1))
@@ -137,25 +167,50 @@ class CoupledTorqueKalman:
         Gamma = expm(aug * self.dt)[:, :ns, ns]
         return Ad, Bd, cd, Gamma, holds_d
 
-    def update(self, y, u_applied, step_model=None) -> Estimate:
+    def update(self, y, u_applied, step_model=None, factorization=None) -> Estimate:
         """Predict with the controller's last step model and ``u_applied``, correct with
-        the measured angles ``y`` (``(n,)``); see :meth:`~slmpc.estimation.kalman.KalmanEstimator.update`."""
-        y = as_array(y, "y", (self.ny,))
+        the measured angles ``y`` (``(n,)``); see :meth:`~slmpc.estimation.kalman.KalmanEstimator.update`.
+
+        ``step_model``: ``(x, lin, Ad, Bd, cd)``, the controller's last transcription
+        (``OCPData.step_model``); ``factorization``: ``(x, (A, B, c))``, the model's
+        factorization it was made from (``OCPData.factorization``). Each is used when
+        its ``x`` is the estimate this prediction starts from."""
+        y = _measurement(y, self.ny)
         if self.z is None:
             self._initialize(y)
         elif u_applied is not None:
-            self._predict(np.asarray(u_applied, dtype=float), step_model)
-            self._correct(y)
-            if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
+            u = np.ascontiguousarray(u_applied, dtype=float)
+            if self.jit:
+                finite = self._step_compiled(y, u, step_model, factorization)
+            else:
+                self._predict(u, step_model, factorization)
+                self._correct(y)
+                finite = np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))
+                self._x_out[:] = self.index.scatter_state(self.z[:, :-1], self.model.nx)
+            if not finite:
                 # the frozen coupling can mislead a joint's filter on a strongly coupled
                 # arm: start again from the measurement rather than hand on NaN
                 self.restarts += 1
                 self._initialize(y)
         d = self.z[:, -1].copy()
-        return Estimate(self.x, d, np.abs(d) >= self.d_max * (1 - 1e-12))
+        return Estimate(self._x_out.copy(), d, np.abs(d) >= self.d_max * (1 - 1e-12))
 
-    def _predict(self, u: np.ndarray, step_model) -> None:
-        Ad, Bd, cd, Gamma, holds_d = self._step_model(step_model, u)
+    def _step_compiled(self, y: np.ndarray, u: np.ndarray, step_model, factorization) -> bool:
+        """Predict and correct in one call of the kernel; whether the result is finite."""
+        from . import _kalman_kernels as kernels
+
+        lin, Ad, Bd, cd, holds_d, F = self._blocks_at(self._x_out, step_model, u, factorization)
+        code = kernels.block_kalman_step(
+            Ad, Bd, cd, lin.A, lin.B, np.ascontiguousarray(F, dtype=float), u, self.dt, kernels.PADE13, True, holds_d,
+            self.index.states, self.index.inputs, self.z, self.P, self._W, self.position_slot, self._V, y,
+            self.d_max, self._P0_dd, self._nis_limit, self._surprised, self._ring, self._counters, self._x_out)
+        if code < 0:
+            return False
+        self.jumps += code
+        return True
+
+    def _predict(self, u: np.ndarray, step_model, factorization=None) -> None:
+        Ad, Bd, cd, Gamma, holds_d = self._step_model(step_model, u, factorization)
         J, ns = Ad.shape[:2]
         s, d = self.z[:, :-1], self.z[:, -1]
         ub = self.index.gather_input(u)

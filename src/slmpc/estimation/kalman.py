@@ -68,7 +68,8 @@ NO_MODEL = (np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0)), n
 def _measurement(y, ny: int) -> np.ndarray:
     """``y`` checked as :func:`~slmpc._validate.as_array` checks it (``(ny,)``, finite),
     without its general conversion when it is a float array already (each step's case)."""
-    if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (ny,) and np.isfinite(y).all():
+    # a finite sum means finite entries (NaN and inf propagate); an overflowing sum is checked in full
+    if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (ny,) and math.isfinite(y.sum()):
         return y  # only read
     return as_array(y, "y", (ny,))
 

@@ -19,6 +19,8 @@ into the step problem a solver takes:
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 import inspect
 from dataclasses import dataclass
@@ -284,12 +286,16 @@ class OCP:
             return x_goal, self.goal_input(data, x_goal)
         key = np.asarray(x_goal, dtype=float).tobytes()
         if data.sensitivity is None or data.sensitivity[0] != key:
-            data.sensitivity = (key, self.model.equilibrium_sensitivity(x_goal))
+            # clipping to the model's bounds, then to the problem's, is one clip to these
+            lo = np.clip(self.model.u_min, self.u_min, self.u_max)
+            hi = np.clip(self.model.u_max, self.u_min, self.u_max)
+            data.sensitivity = (key, self.model.equilibrium_sensitivity(x_goal), lo, hi)
         linear = data.sensitivity[1]
         if linear is not None:  # the equilibrium is linear in d: no solve per step
             u_0, S = linear
-            u_t = np.clip(np.clip(u_0 + S @ disturbance, self.model.u_min, self.model.u_max), self.u_min, self.u_max)
-            require_finite("the model's equilibrium under the disturbance", u_target=u_t)
+            u_t = np.clip(u_0 + S @ disturbance, data.sensitivity[2], data.sensitivity[3])
+            if not math.isfinite(u_t.sum()):  # a finite sum: finite entries
+                require_finite("the model's equilibrium under the disturbance", u_target=u_t)
             return np.asarray(x_goal, dtype=float), u_t
         x_t, u_t = self.model.equilibrium(x_goal, disturbance)
         u_t = np.clip(np.asarray(u_t, dtype=float), self.u_min, self.u_max)
