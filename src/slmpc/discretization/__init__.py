@@ -38,14 +38,28 @@ def euler(A, B, c, dt):
     return eye + dt * A, dt * B, dt * c
 
 
+#: block size from which :func:`zoh` exponentiates by blocks (``_block_expm``): below it
+#: the whole augmented matrix is as cheap (Coupled Torque's 2-state joints)
+BLOCK_FORM_SIZE = 4
+
+
 def zoh(A, B, c, dt):
     """Exact zero-order-hold step on stacked blocks via ``expm([[A, B, c], [0, 0, 0]] dt)``.
 
-    The exponential is the compiled kernel of ``slmpc.discretization._expm`` (scaling and squaring,
-    Padé [6/6], agreeing with :func:`scipy.linalg.expm` to rounding), one call for the
-    whole stack: a Coupled-Torque step has one small block per joint.
+    One compiled call for the whole stack (a Coupled-Torque step has one small block per
+    joint), agreeing with :func:`scipy.linalg.expm` to rounding: for blocks of
+    ``BLOCK_FORM_SIZE`` states or more, scaling and squaring with Padé [13/13] on the
+    blocks of the augmented matrix (``slmpc.discretization._block_expm``: its products
+    cost ``ns^2 (ns + nb + 1)``, a third of the whole matrix's on the 7-joint chain);
+    below, Padé [6/6] on the whole augmented matrix (``slmpc.discretization._expm``).
     """
     ns, nb = A.shape[-1], B.shape[-1]
+    if ns >= BLOCK_FORM_SIZE and A.ndim == 3:
+        from ._block_expm import PADE13, zoh_stack
+
+        G = np.concatenate([B, np.asarray(c, dtype=float)[..., None]], axis=-1)
+        E = zoh_stack(np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(G, dtype=float), float(dt), PADE13)
+        return E[..., :ns], E[..., ns: ns + nb], E[..., -1]
     size = ns + nb + 1
     aug = np.zeros(A.shape[:-2] + (size, size))
     aug[..., :ns, :ns] = A
