@@ -313,49 +313,56 @@ def test_benchmark_measures_every_peer_on_a_short_closed_loop():
 
 # ----------------------------------------------------------------------------------------
 def kernel_loop_flops(problem) -> int:
-    """Flops of the segment condensing kernel counted by walking its loops (dense)."""
+    """Flops of the backward condensing kernel counted by walking its loops (dense)."""
     from slmpc.problem import segment_of_step
 
     J, ns, nb = problem.model.Bd.shape
     H, S = problem.horizon, problem.segments
-    m, n = ns + nb, S * nb
+    m = ns + nb
     lengths = np.bincount(segment_of_step(H, S), minlength=S)
     total = 0
     for _ in range(J):
         flops = 0
-        for _i in range(int(lengths.max())):
-            flops += ns * m * 2 * ns  # Q Phi_i
-            for r in range(m):
-                for col in range(r, m):
-                    flops += 2 * ns + 1  # M_{i+1}[r, col]
-            flops += ns * m * 2 * ns + ns * nb  # Phi_{i+1}
+        for _i in range(int(lengths.max())):  # _segment_powers
+            flops += ns * ns * m * 2  # Q Phi_i
+            for _a in range(ns):
+                for r in range(m):
+                    flops += 2 * (m - r)  # M_{i+1}[r, r:]
+            flops += ns * ns * m * 2 + ns * nb  # Phi_{i+1}
             flops += ns * 2 * ns  # d_{i+1}
-        for s, L in enumerate(lengths):
-            ncol = s * nb
+        for L in lengths:  # forward
             flops += 2 * nb * nb  # L R
             for _k in range(int(L)):
                 flops += ns  # e
                 flops += m * (2 * ns + 1)  # lin
-                flops += ns * 2 * ns + 2 * ns  # e' Q e
-                flops += nb * 2 * nb + nb + 2 * nb  # R u_ref, lin, const
+                flops += ns * (2 * ns + 2)  # e' Q e
+                flops += nb * (2 * nb + 3)  # R u_ref, lin, const
             flops += m * 2 * ns  # My t + lin
             flops += 3 * ns  # t'(My t + 2 lin)
-            flops += ns * ns * ncol * 2  # Mxx G
-            for _a in range(ns):
-                for col in range(ncol):
-                    flops += 1 + 2 * (ncol - col) + 2 * nb + 2
-            flops += 2 * nb + 2 * (nb * (nb + 1) // 2)
-            flops += ns * 2 * ns + ns * ns * ncol * 2  # A^L x, A^L G
-        flops += ns + ns * 2 * ns + 2 * ns  # terminal f, Q_f f, const
-        flops += ns * ns * n * 2  # Q_f G
-        for _a in range(ns):
-            for col in range(n):
-                flops += 3 + 2 * (n - col)
+            flops += ns * 2 * ns  # f_{s+1}
+        flops += ns + ns * (2 * ns + 2)  # terminal e, rho, const
+        for _s in range(S):  # backward
+            flops += ns * ns * m * 2  # V [Phi_x, Gamma]
+            flops += nb * ns * m * 2  # K and the diagonal block
+            flops += nb * nb  # the diagonal block's entries
+            flops += nb * (2 * ns + 1)  # q
+            flops += ns * 2 * ns  # rho
+            flops += ns * ns * ns * 2  # V
+            flops += 2 * (ns * (ns - 1) // 2)  # symmetrized
+        uniform = bool(np.all(lengths == lengths[0]))
+        if uniform:
+            flops += max(S - 2, 0) * ns * ns * nb * 2  # Phi_x^k Gamma
+        for i in range(1, S):
+            for j in range(i - 1, -1, -1):
+                flops += nb * nb * (2 * ns + 1)  # the block (i, j)
+                if not uniform and j > 0:
+                    flops += nb * ns * ns * 2  # Y Phi_x
         total += flops
     return total
 
 
-@pytest.mark.parametrize("shape", [dict(J=1, ns=4, nb=2, H=9, S=3), dict(J=3, ns=2, nb=1, H=12, S=4)])
+@pytest.mark.parametrize("shape", [dict(J=1, ns=4, nb=2, H=9, S=3), dict(J=3, ns=2, nb=1, H=12, S=4),
+                                   dict(J=1, ns=3, nb=2, H=11, S=4)])
 def test_condensing_flops_match_a_count_of_the_kernel_loops(shape):
     problem = random_problem(np.random.default_rng(8), **shape)
     assert condensing_flops(problem) == kernel_loop_flops(problem)

@@ -114,18 +114,29 @@ def test_condensed_cost_and_states_equal_the_rollout(pad):
 
 
 @pytest.mark.skipif(numba_missing, reason="numba not installed")
-def test_compiled_condensing_equals_matrix_power_condensing():
+@pytest.mark.parametrize("ns, nb, H, S", [(3, 2, 11, 4), (3, 2, 12, 4), (14, 7, 50, 10), (2, 1, 7, 7), (4, 2, 9, 1)])
+def test_compiled_condensing_equals_matrix_power_condensing(ns, nb, H, S):
+    """The backward recursion (the one the solver runs) and the forward one against the
+    matrix-power form: uneven segments (11 steps in 4) and even ones (its shortcut), one
+    step per segment, one segment, a padded input; and the two recursions' start-state
+    sensitivities of the gradient against each other."""
     from slmpc.solvers import _qp_kernels as kernels
 
-    rng = np.random.default_rng(2)
-    problem = random_problem(rng, J=4, ns=3, nb=2, H=11, S=4, pad=True)
+    rng = np.random.default_rng(2 + ns + H)
+    problem = random_problem(rng, J=2 if ns > 10 else 4, ns=ns, nb=nb, H=H, S=S, pad=True)
     cq = condense(problem)
     m = problem.model
-    P, q, const = kernels.condense_blocks(m.Ad, m.Bd, m.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q,
-                                          problem.R, problem.Q_f, segment_layout(11, 4)[0], 4)
-    np.testing.assert_allclose(P, cq.P, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(q, cq.q, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(const, cq.const, rtol=1e-12)
+    args = (m.Ad, m.Bd, m.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R, problem.Q_f,
+            segment_layout(H, S)[0], S)
+    P, q, const = kernels.condense_blocks(*args)
+    P_f, q_f, const_f, M_f = kernels.condense_blocks_forward(*args)
+    _, _, _, M = kernels.condense_blocks_sensitivity(*args)
+    for got in ((P, q, const), (P_f, q_f, const_f)):
+        np.testing.assert_allclose(got[0], cq.P, rtol=1e-12, atol=1e-10 * np.abs(cq.P).max())
+        np.testing.assert_allclose(got[1], cq.q, rtol=1e-12, atol=1e-10 * np.abs(cq.q).max())
+        np.testing.assert_allclose(got[2], cq.const, rtol=1e-12)
+    np.testing.assert_array_equal(P, P.transpose(0, 2, 1))
+    np.testing.assert_allclose(M, M_f, rtol=1e-12, atol=1e-12 * np.abs(M_f).max())
 
 
 # ----------------------------------------------------------------------------------------

@@ -4,19 +4,23 @@ The conventions of :mod:`slmpc.analysis.flops`: a multiplication, an addition or
 subtraction is one flop (a square root too); nothing is fused.
 
 Condensing (:func:`condensing_flops`) counts what the compiled kernel
-``slmpc.solvers._qp_kernels.condense_blocks`` executes, per block (``m = ns + nb``,
-``L`` the segments' lengths, ``Lmax`` the longest, ``ncol = s nb`` the columns entered
-before segment ``s``, ``n = S nb``):
+``slmpc.solvers._qp_kernels.condense_blocks`` executes (its backward recursion), per
+block (``m = ns + nb``, ``L`` the segments' lengths, ``Lmax`` the longest, ``n = S nb``):
 
 - once, for ``i < Lmax``: ``Q Phi_i`` (``2 ns^2 m``), the upper triangle of
-  ``M_{i+1} = M_i + Phi_i' Q Phi_i`` (``(2 ns + 1) m (m + 1) / 2``), ``Phi_{i+1} =
-  A Phi_i + [0, B]`` and ``d_{i+1} = A d_i + c`` (``2 ns^2 m + ns nb + 2 ns^2``);
-- per segment: ``M_L + L R`` (``2 nb^2``); per step of it the linear term and the
-  constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``); ``My t + lin``
-  (``2 ns m``) and ``t'(My t + 2 lin)`` (``3 ns``); ``Mxx G`` (``2 ns^2 ncol``); the
-  updates of ``q`` and ``P`` (``ns (ncol (3 + 2 nb) + ncol (ncol + 1)) + 2 nb +
-  nb (nb + 1)``); the propagation by ``A^L`` (``2 ns^2 + 2 ns^2 ncol``);
-- the terminal cost on ``x_H`` (``ns + 2 ns^2 + 2 ns + 2 ns^2 n + ns (3 n + n (n + 1))``).
+  ``M_{i+1} = M_i + Phi_i' Q Phi_i`` (``ns m (m + 1)``), ``Phi_{i+1} = A Phi_i + [0, B]``
+  and ``d_{i+1} = A d_i + c`` (``2 ns^2 m + ns nb + 2 ns^2``);
+- forward, per segment: ``M_L + L R`` (``2 nb^2``); per step of it the linear term and
+  the constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``); ``My t + lin``
+  (``2 ns m``), ``t'(My t + 2 lin)`` (``3 ns``) and the free response's next state
+  (``2 ns^2``); then the terminal cost (``ns + 2 ns^2 + 2 ns``);
+- backward, per segment: ``V [Phi_x, Gamma]`` (``2 ns^2 m``), ``K`` and the diagonal
+  block (``2 nb ns m + nb^2``), the gradient (``nb (2 ns + 1)``), the adjoint
+  (``2 ns^2``), ``V <- M_xx + Phi_x' V Phi_x`` (``2 ns^3``) and its symmetrization
+  (``ns (ns - 1)``);
+- below the diagonal, ``S (S - 1) / 2`` blocks of ``nb^2 (2 ns + 1)``, and the carried
+  products: with one segment length the powers ``Phi_x^k Gamma`` (``2 (S - 2) ns^2 nb``),
+  otherwise ``(S - 1) (S - 2) / 2`` products ``Y Phi_x`` (``2 nb ns^2``).
 
 Matrices are counted dense (the kernel skips exact zeros of ``M_L``, ``A^L`` and
 ``G``, which these dense products rarely have).
@@ -54,18 +58,20 @@ def condensing_flops(problem) -> int:
     ns, nb = problem.x0.shape[1], problem.block_inputs
     H, S = problem.horizon, problem.segments
     lengths = np.bincount(segment_of_step(H, S), minlength=S)
-    m, n = ns + nb, S * nb
-    setup = int(lengths.max()) * (2 * ns * ns * m + (2 * ns + 1) * m * (m + 1) // 2 + 2 * ns * ns * m + ns * nb
-                                  + 2 * ns * ns)
+    m = ns + nb
+    setup = int(lengths.max()) * (2 * ns * ns * m + ns * m * (m + 1) + 2 * ns * ns * m + ns * nb + 2 * ns * ns)
     per_step = ns + m * (2 * ns + 1) + 2 * ns * ns + 2 * ns + 2 * nb * nb + 3 * nb
-    segments = 0
-    for s, L in enumerate(lengths):
-        ncol = s * nb
-        segments += (2 * nb * nb + int(L) * per_step + 2 * ns * m + 3 * ns + 2 * ns * ns * ncol
-                     + ns * (ncol * (3 + 2 * nb) + ncol * (ncol + 1)) + 2 * nb + nb * (nb + 1)
-                     + 2 * ns * ns + 2 * ns * ns * ncol)
-    terminal = ns + 2 * ns * ns + 2 * ns + 2 * ns * ns * n + ns * (3 * n + n * (n + 1))
-    return int(problem.n_blocks * (setup + segments + terminal))
+    forward = sum(2 * nb * nb + int(L) * per_step + 2 * ns * m + 3 * ns + 2 * ns * ns for L in lengths)
+    terminal = ns + 2 * ns * ns + 2 * ns
+    backward = S * (2 * ns * ns * m + 2 * nb * ns * m + nb * nb + nb * (2 * ns + 1) + 2 * ns * ns + 2 * ns**3
+                    + ns * (ns - 1))
+    pairs = S * (S - 1) // 2
+    below = pairs * nb * nb * (2 * ns + 1)
+    if np.all(lengths == lengths[0]):
+        below += 2 * max(S - 2, 0) * ns * ns * nb
+    else:
+        below += (S - 1) * (S - 2) // 2 * 2 * nb * ns * ns
+    return int(problem.n_blocks * (setup + forward + terminal + backward + below))
 
 
 def box_qp_solve_flops(n: int, free: int) -> int:

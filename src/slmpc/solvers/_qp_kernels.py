@@ -3,8 +3,11 @@
 Per-block routines, and kernels that loop over the ``J`` blocks in compiled code:
 
 - :func:`condense_blocks`: the condensed Hessian, gradient and constant of every block
-  (the quantities of :func:`slmpc.solvers.qp.condense`, by a forward recursion over the
-  horizon instead of matrix powers: an independent second implementation).
+  (the quantities of :func:`slmpc.solvers.qp.condense`, by a backward recursion over
+  the segments, :func:`_condense_backward`, instead of matrix powers: an independent
+  second implementation). :func:`condense_blocks_forward` does the same by the forward
+  recursion (:func:`_condense_one`, what the solver ran before: two to three times the
+  work on one large block), kept as a third implementation for the tests.
 - :func:`box_qp_blocks`: ``min 1/2 z'Pz + q'z, lo <= z <= hi`` per block, projected
   Newton then a primal active-set method if it stalls (the method of
   :func:`slmpc.solvers.qp.box_qp`, with scalar loops and a small Cholesky, so an
@@ -80,6 +83,55 @@ def _segment_workspace(seg, segments, ns, nb):
 
 
 @njit(cache=True)
+def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
+    """A segment's step maps for every length ``i = 0 .. Lmax``: ``Phi_i = [A^i,
+    sum_{j<i} A^j B]`` (``(ns, m)``), ``d_i = sum_{j<i} A^j c``, ``Q Phi_i`` and the
+    cumulative cost ``M_i = sum_{k<i} Phi_k' Q Phi_k`` (``(m, m)``), ``m = ns + nb``."""
+    ns, nb = B.shape
+    m = ns + nb
+    Lmax = Phi.shape[0] - 1
+    Phi[0] = 0.0
+    d[0] = 0.0
+    Mcum[0] = 0.0
+    for a in range(ns):
+        Phi[0, a, a] = 1.0
+    # loops in axpy order (the innermost runs along a row: it vectorizes), zeros of Q
+    # (a diagonal weight) and of A skipped
+    for i in range(Lmax):
+        QPhi[i] = 0.0
+        for a in range(ns):
+            for b in range(ns):
+                w = Q[a, b]
+                if w != 0.0:
+                    for col in range(m):
+                        QPhi[i, a, col] += w * Phi[i, b, col]
+        Mcum[i + 1] = Mcum[i]
+        for a in range(ns):
+            for r in range(m):
+                p = Phi[i, a, r]
+                if p != 0.0:
+                    for col in range(r, m):
+                        Mcum[i + 1, r, col] += p * QPhi[i, a, col]
+        for r in range(m):
+            for col in range(r + 1, m):
+                Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
+        # Phi_{i+1} = A Phi_i + [0, B],  d_{i+1} = A d_i + c
+        Phi[i + 1] = 0.0
+        for a in range(ns):
+            for b in range(ns):
+                w = A[a, b]
+                if w != 0.0:
+                    for col in range(m):
+                        Phi[i + 1, a, col] += w * Phi[i, b, col]
+            for b in range(nb):
+                Phi[i + 1, a, ns + b] += B[a, b]
+            acc = c[a]
+            for b in range(ns):
+                acc += A[a, b] * d[i, b]
+            d[i + 1, a] = acc
+
+
+@njit(cache=True)
 def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, Mj):
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
@@ -107,40 +159,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
     first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e, Ab, An, MA = ws  # t = [f_b; 0], Mt = My t + lin
     sens = Mj.shape[0] > 0  # Ab = d x_b / d x0, MA = d Mt / d x0
-    Lmax = Phi.shape[0] - 1
-    # Phi_i, d_i for i = 0 .. Lmax, Q Phi_i, and the cumulative M_L
-    Phi[0] = 0.0
-    d[0] = 0.0
-    Mcum[0] = 0.0
-    for a in range(ns):
-        Phi[0, a, a] = 1.0
-    for i in range(Lmax):
-        for a in range(ns):
-            for col in range(m):
-                acc = 0.0
-                for b in range(ns):
-                    acc += Q[a, b] * Phi[i, b, col]
-                QPhi[i, a, col] = acc
-        for r in range(m):
-            for col in range(r, m):
-                acc = 0.0
-                for a in range(ns):
-                    acc += Phi[i, a, r] * QPhi[i, a, col]
-                Mcum[i + 1, r, col] = Mcum[i, r, col] + acc
-                Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
-        # Phi_{i+1} = A Phi_i + [0, B],  d_{i+1} = A d_i + c
-        for a in range(ns):
-            for col in range(m):
-                acc = 0.0
-                for b in range(ns):
-                    acc += A[a, b] * Phi[i, b, col]
-                Phi[i + 1, a, col] = acc
-            for b in range(nb):
-                Phi[i + 1, a, ns + b] += B[a, b]
-            acc = c[a]
-            for b in range(ns):
-                acc += A[a, b] * d[i, b]
-            d[i + 1, a] = acc
+    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
     for a in range(ns):
         xf[a] = x0[a]
     if sens:
@@ -278,6 +297,240 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     for col in range(n):
         for col2 in range(col + 1, n):
             Pj[col2, col] = Pj[col, col2]
+    return const
+
+
+@njit(cache=True)
+def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj):
+    """:func:`_condense_one` by a backward recursion: the same ``Pj``, ``qj``, ``Mj`` and
+    constant (its arguments, less the forward sensitivities' buffers), in fewer
+    operations for blocks of many states.
+
+    On the segments (``y_s = [x_s; u_s]``, ``x_{s+1} = Phi_x x_s + Gamma u_s + d``, the
+    stage cost ``y' M_s y + 2 y' l_s`` as in :func:`_condense_one`), the cost-to-go
+    ``V_S = Q_f``, ``V_s = M_xx + Phi_x' V_{s+1} Phi_x`` gives the Hessian without the
+    sensitivities of every state to every input: the diagonal blocks
+    ``2 (M_uu + Gamma' V_{s+1} Gamma)``, and below them ``2 K_i Phi_x^(i-j-1) Gamma_j``
+    with ``K_i = M_ux + Gamma_i' V_{i+1} Phi_x``. The gradient comes from the adjoint of
+    the free response (``rho_S = Q_f (f_S - x_ref)``, ``rho_s = (M t + l)_x + Phi_x'
+    rho_{s+1}``: ``q_s = 2 ((M t + l)_u + Gamma' rho_{s+1})``), its start-state
+    sensitivity is ``2 K_s Psi_s`` with ``Psi_s = d f_s / d x0``. Per step this costs
+    ``S (2 ns^3 + ...) + S^2 / 2 (ns^2 nb + ns nb^2)`` against the forward form's
+    ``S^3 ns nb^2 / 3``: on the 7-joint chain's one block (ns 14, nb 7, S 10) about half.
+    """
+    ns, nb = B.shape
+    H = seg.shape[0]
+    n = Pj.shape[0]
+    S = n // nb
+    m = ns + nb
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    first, Phi, d, QPhi, Mcum = ws[0], ws[1], ws[2], ws[3], ws[4]
+    e = ws[9]
+    sens = Mj.shape[0] > 0
+    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
+    # forward: the free response f_s, each segment's cost M_s (My) and M_s t_s + l_s (Mt)
+    My = np.empty((S, m, m))
+    Mt = np.empty((S, m))
+    lin = np.empty(m)
+    f = np.empty((S + 1, ns))
+    for a in range(ns):
+        f[0, a] = x0[a]
+    const = 0.0
+    for s in range(S):
+        k0, L = first[s], first[s + 1] - first[s]
+        for r in range(m):
+            for col in range(m):
+                My[s, r, col] = Mcum[L, r, col]
+            lin[r] = 0.0
+        for a in range(nb):
+            for b in range(nb):
+                My[s, ns + a, ns + b] += L * R[a, b]
+        for i in range(L):
+            k = k0 + i
+            kx = k if moving_x else 0
+            for a in range(ns):
+                e[a] = d[i, a] - x_ref[kx, a]
+            for r in range(m):
+                acc = 0.0
+                for a in range(ns):
+                    acc += QPhi[i, a, r] * e[a]
+                lin[r] += acc
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * e[b]
+                const += e[a] * acc
+            ku = k if moving_u else 0
+            for a in range(nb):
+                acc = 0.0
+                for b in range(nb):
+                    acc += R[a, b] * u_ref[ku, b]
+                lin[ns + a] -= acc
+                const += u_ref[ku, a] * acc
+        for r in range(m):
+            acc = lin[r]
+            for a in range(ns):
+                acc += My[s, r, a] * f[s, a]
+            Mt[s, r] = acc
+        for a in range(ns):
+            const += f[s, a] * (Mt[s, a] + lin[a])  # t'M t + 2 t'l with t = [f_s; 0]
+        PhiL = Phi[L]
+        for a in range(ns):
+            acc = d[L, a]
+            for b in range(ns):
+                acc += PhiL[a, b] * f[s, b]
+            f[s + 1, a] = acc
+    kx = H if moving_x else 0
+    rho = np.empty(ns)
+    rho_n = np.empty(ns)
+    for a in range(ns):
+        e[a] = f[S, a] - x_ref[kx, a]
+    for a in range(ns):
+        acc = 0.0
+        for b in range(ns):
+            acc += Q_f[a, b] * e[b]
+        rho[a] = acc
+        const += e[a] * acc
+    # backward: V, K_s, the diagonal blocks and the gradient (loops in axpy order)
+    V = np.empty((ns, ns))
+    V[:, :] = Q_f
+    VPhi = np.empty((ns, m))  # V [Phi_x, Gamma]
+    KG = np.empty((nb, m))  # Gamma' V [Phi_x, Gamma] + M_u.: [K_s, the diagonal block]
+    K = np.empty((S, nb, ns))
+    for s in range(S - 1, -1, -1):
+        L = first[s + 1] - first[s]
+        PhiL = Phi[L]
+        off = s * nb
+        VPhi[:, :] = 0.0
+        for a in range(ns):
+            for k in range(ns):
+                v = V[a, k]
+                if v != 0.0:
+                    for b in range(m):
+                        VPhi[a, b] += v * PhiL[k, b]
+        for a in range(nb):
+            for b in range(m):
+                KG[a, b] = My[s, ns + a, b]
+            for k in range(ns):
+                g = PhiL[k, ns + a]
+                if g != 0.0:
+                    for b in range(m):
+                        KG[a, b] += g * VPhi[k, b]
+            for b in range(ns):
+                K[s, a, b] = KG[a, b]
+            for b in range(nb):
+                Pj[off + a, off + b] = KG[a, ns + b] + KG[b, ns + a] if b < a else 2.0 * KG[a, ns + b]
+            acc = Mt[s, ns + a]
+            for k in range(ns):
+                acc += PhiL[k, ns + a] * rho[k]
+            qj[off + a] = 2.0 * acc
+        for a in range(nb):  # symmetric to rounding: make it exactly so
+            for b in range(a):
+                Pj[off + b, off + a] = Pj[off + a, off + b]
+        for a in range(ns):  # rho <- (M t + l)_x + Phi_x' rho
+            acc = Mt[s, a]
+            for k in range(ns):
+                acc += PhiL[k, a] * rho[k]
+            rho_n[a] = acc
+        for a in range(ns):
+            rho[a] = rho_n[a]
+        for a in range(ns):  # V <- M_xx + Phi_x' V Phi_x
+            for b in range(ns):
+                V[a, b] = My[s, a, b]
+        for k in range(ns):
+            for a in range(ns):
+                p = PhiL[k, a]
+                if p != 0.0:
+                    for b in range(ns):
+                        V[a, b] += p * VPhi[k, b]
+        for a in range(ns):  # symmetric to rounding: make it exactly so
+            for b in range(a):
+                v = 0.5 * (V[a, b] + V[b, a])
+                V[a, b] = v
+                V[b, a] = v
+    uniform = True
+    for j in range(S):
+        uniform = uniform and first[j + 1] - first[j] == first[1] - first[0]
+    if uniform:  # one segment length: the block (i, j) = 2 K_i W_(i-j-1), W_k = Phi_x^k Gamma
+        PhiL = Phi[first[1] - first[0]]
+        Wk = np.empty((max(S - 1, 1), ns, nb))
+        for a in range(ns):
+            for b in range(nb):
+                Wk[0, a, b] = PhiL[a, ns + b]
+        for k in range(1, S - 1):
+            Wk[k] = 0.0
+            for a in range(ns):
+                for c2 in range(ns):
+                    p = PhiL[a, c2]
+                    if p != 0.0:
+                        for b in range(nb):
+                            Wk[k, a, b] += p * Wk[k - 1, c2, b]
+        for i in range(1, S):
+            for j in range(i):
+                W = Wk[i - 1 - j]
+                for a in range(nb):
+                    for b in range(nb):
+                        acc = 0.0
+                        for k in range(ns):
+                            acc += K[i, a, k] * W[k, b]
+                        Pj[i * nb + a, j * nb + b] = 2.0 * acc
+                        Pj[j * nb + b, i * nb + a] = 2.0 * acc
+        S_rows = 0
+    else:
+        S_rows = S
+    # below the diagonal, row by row: Y = K_i Phi_x^(i-j-1) carried back over the
+    # segments, the block (i, j) = 2 Y Gamma_j
+    Y = np.empty((nb, ns))
+    Yn = np.empty((nb, ns))
+    Hij = np.empty((nb, nb))
+    for i in range(1, S_rows):
+        for a in range(nb):
+            for b in range(ns):
+                Y[a, b] = K[i, a, b]
+        for j in range(i - 1, -1, -1):
+            PhiL = Phi[first[j + 1] - first[j]]
+            Hij[:, :] = 0.0
+            for a in range(nb):
+                for k in range(ns):
+                    y = Y[a, k]
+                    if y != 0.0:
+                        for b in range(nb):
+                            Hij[a, b] += y * PhiL[k, ns + b]
+            for a in range(nb):
+                for b in range(nb):
+                    Pj[i * nb + a, j * nb + b] = 2.0 * Hij[a, b]
+                    Pj[j * nb + b, i * nb + a] = 2.0 * Hij[a, b]
+            if j > 0:
+                Yn[:, :] = 0.0
+                for a in range(nb):
+                    for k in range(ns):
+                        y = Y[a, k]
+                        if y != 0.0:
+                            for b in range(ns):
+                                Yn[a, b] += y * PhiL[k, b]
+                Y[:, :] = Yn
+    if sens:  # dq_s/dx0 = 2 K_s Psi_s, Psi_0 = I, Psi_{s+1} = Phi_x Psi_s
+        Psi = np.zeros((ns, ns))
+        Psn = np.empty((ns, ns))
+        for a in range(ns):
+            Psi[a, a] = 1.0
+        for s in range(S):
+            for a in range(nb):
+                for b in range(ns):
+                    acc = 0.0
+                    for k in range(ns):
+                        acc += K[s, a, k] * Psi[k, b]
+                    Mj[s * nb + a, b] = 2.0 * acc
+            L = first[s + 1] - first[s]
+            for a in range(ns):
+                for b in range(ns):
+                    acc = 0.0
+                    for k in range(ns):
+                        acc += Phi[L, a, k] * Psi[k, b]
+                    Psn[a, b] = acc
+            for a in range(ns):
+                for b in range(ns):
+                    Psi[a, b] = Psn[a, b]
     return const
 
 
@@ -504,7 +757,7 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
 # ----------------------------------------------------------------------------------------
 # batched over blocks
 @njit(cache=True)
-def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensitivity):
+def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensitivity, forward=False):
     J, ns, nb = Bd.shape
     n = segments * nb
     P = np.zeros((J, n, n))
@@ -515,8 +768,12 @@ def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensit
     f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
     ws = _segment_workspace(seg, segments, ns, nb)
     for j in range(J):
-        const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                 P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws, M[j])
+        if forward:
+            const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
+                                     P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws, M[j])
+        else:
+            const[j] = _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
+                                          P[j], q[j], ws, M[j])
     return P, q, const, M
 
 
@@ -550,6 +807,13 @@ def condense_blocks_sensitivity(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, se
     start state: ``q(x0') = q(x0) + M (x0' - x0)`` (the real-time-iteration split
     condenses before the measurement and only moves ``q`` with it)."""
     return _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, True)
+
+
+@njit(cache=True)
+def condense_blocks_forward(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
+    """:func:`condense_blocks_sensitivity` by the forward recursion (:func:`_condense_one`):
+    the second implementation the tests compare the backward one with."""
+    return _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, True, True)
 
 
 @njit(cache=True)
@@ -656,8 +920,6 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
                 unbounded = False
     Pj, qj = np.empty((n, n)), np.empty(n)
     lo, hi = np.empty(n), np.empty(n)
-    G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
-    f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
     ws = _segment_workspace(seg, segments, ns, nb)
     no_sensitivity = np.zeros((0, ns))
     g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -675,8 +937,8 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     for j in range(J):
         Pj[:, :] = 0.0
         qj[:] = 0.0
-        _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                      Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, no_sensitivity)
+        _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, Pj, qj, ws,
+                           no_sensitivity)
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):
