@@ -209,6 +209,41 @@ def test_joint_positions_tip_of_straight_arm():
     np.testing.assert_allclose(pts[-1], [0.0, 1.75], atol=1e-14)
 
 
+@pytest.mark.parametrize("n", [1, 3, 7, 12])
+def test_compiled_taylor_terms_equal_the_numpy_dynamics_and_jacobian(n):
+    """PlanarChain.taylor_terms (one compiled call) against its NumPy dynamics and
+    closed-form Jacobian, and those against central differences; the inner PD's (in the
+    kernel with its own or no gravity compensation, by the chain rule on the arm's
+    kernel with a second arm's) against its own NumPy jacobian;
+    a subclass (TwoLink) and a clipped PD torque take the NumPy path."""
+    from slmpc.models.base import Model
+
+    rng = np.random.default_rng(30 + n)
+    arm = slmpc.robots.planar_chain(n, m=rng.uniform(0.5, 2.0, n), l=rng.uniform(0.2, 1.0, n), friction=0.2)
+    pds = [slmpc.robots.inner_pd(arm, kp=rng.uniform(5, 30, n), kd=5.0, gravity_compensation=comp)
+           for comp in (True, False, slmpc.robots.planar_chain(n, m=1.2))]
+    for model in (arm, *pds):
+        for _ in range(3):
+            x, u = np.concatenate([rng.uniform(-2, 2, n), 3 * rng.standard_normal(n)]), rng.standard_normal(n)
+            f, Jx, Ju = model.taylor_terms(x, u)
+            Jx0, Ju0 = model.jacobian(x, u)
+            np.testing.assert_allclose(f, model.dynamics(x, u), rtol=1e-10, atol=1e-10)
+            for got, want in ((Jx, Jx0), (Ju, Ju0)):
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(want).max()))
+            Jx_fd, Ju_fd = Model.jacobian(model, x, u)
+            np.testing.assert_allclose(Jx, Jx_fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(Jx_fd).max()))
+            np.testing.assert_allclose(Ju, Ju_fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(Ju_fd).max()))
+    two = slmpc.robots.two_link()
+    x, u = rng.standard_normal(4), rng.standard_normal(2)
+    f, Jx, Ju = two.taylor_terms(x, u)
+    np.testing.assert_array_equal(f, two.dynamics(x, u))
+    np.testing.assert_array_equal(Jx, two.jacobian(x, u)[0])
+    clipped = slmpc.robots.inner_pd(slmpc.robots.planar_chain(n, tau_max=0.5), kp=20.0, kd=5.0)
+    x = np.concatenate([np.full(n, 1.0), np.zeros(n)])
+    f, Jx, Ju = clipped.taylor_terms(x, np.zeros(n))  # the PD asks for 20 N m: clipped
+    np.testing.assert_array_equal(Jx, clipped.jacobian(x, np.zeros(n))[0])
+
+
 def test_compiled_chain_factorization_equals_the_numpy_form():
     """PlanarChain.factorized (one compiled call) against RigidArm.factorized on the
     chain's own NumPy D, C and g, and against the dynamics it factorizes."""

@@ -276,8 +276,8 @@ class KalmanEstimator:
         it already (Fixed State)."""
         model = self.model
         if self.linearization == "taylor":
-            A, B = model.jacobian(x, u)
-            c = model.dynamics(x, u) - A @ x - B @ u
+            f, A, B = model.taylor_terms(x, u)
+            c = f - A @ x - B @ u
             F = model.joint_force_input(x) if self.nd else None
         else:
             if factorization is None:

@@ -86,8 +86,8 @@ def taylor(model: Model, x_start, u_start=None) -> AffineBlocks:
     """First-order Taylor expansion of ``f`` at ``(x_start, u_start)``, one block:
     ``x' = J_x x + J_u u + (f(x_s, u_s) - J_x x_s - J_u u_s)``."""
     x, u = _start(model, x_start, u_start)
-    Jx, Ju = model.jacobian(x, u)
-    c = model.dynamics(x, u) - Jx @ x - Ju @ u
+    f, Jx, Ju = model.taylor_terms(x, u)
+    c = f - Jx @ x - Ju @ u
     return AffineBlocks(Jx[None], Ju[None], c[None], full_block(model.nx, model.nu), model.nx, model.nu,
                         "taylor", x, u)
 

@@ -161,6 +161,13 @@ class Model(ABC):
             Ju[:, i] = (self.dynamics(x, u + du) - self.dynamics(x, u - du)) / (2 * h)
         return Jx, Ju
 
+    def taylor_terms(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(f(x, u) (nx,), df/dx (nx, nx), df/du (nx, nu))``: what a Taylor expansion at
+        ``(x, u)`` needs, from :meth:`dynamics` and :meth:`jacobian`. Models that compute
+        them together for less override this."""
+        Jx, Ju = self.jacobian(x, u)
+        return np.asarray(self.dynamics(x, u), dtype=float), Jx, Ju
+
     def _jacobian_batched(self, x: np.ndarray, u: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         """The central differences of :meth:`jacobian` in one call of the vectorized
         dynamics (every perturbed state and input stacked)."""

@@ -23,7 +23,7 @@ import numpy as np
 from .._validate import bounds_pair, checked_keywords, per_joint
 from ..errors import ArgumentTypeError
 from .base import Model
-from .rigid import RigidArm
+from .rigid import PlanarChain, RigidArm
 
 
 class InnerPD(Model):
@@ -131,6 +131,37 @@ class InnerPD(Model):
         if self._g_hat_arm is not None:
             dtau_dx[:, :n] += self._g_hat_arm.gravity_jacobian(q)
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
+
+    def taylor_terms(self, x, u):
+        """``(f, df/dx, df/du)`` by the chain rule of :meth:`jacobian` on the arm's
+        ``taylor_terms`` at the PD torque (one compiled call for a planar chain);
+        :meth:`dynamics` and :meth:`jacobian` where the torque is clipped or the arm
+        has no derivatives of its own."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        n = self.n
+        if type(self.arm).jacobian is Model.jacobian or x.shape != (2 * n,) or u.shape != (n,):
+            return super().taylor_terms(x, u)
+        own = self._g_hat_arm is self.arm
+        if type(self.arm) is PlanarChain and (own or self._g_hat_arm is None):
+            from ._chain_taylor import chain_taylor
+
+            arm = self.arm
+            f, Jx, Ju, ok = chain_taylor(arm._M, arm._mu, arm.inertia, arm.friction, arm.g,
+                                         np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), u, self.kp,
+                                         self.kd, own, arm.u_min, arm.u_max)
+            if ok and np.isfinite(f.sum() + Jx.sum() + Ju.sum()):
+                return f, Jx, Ju
+        q = x[:n]
+        tau = self.kp * (u - q) - self.kd * x[n:] + self._g_hat(q)
+        if self._clip and np.any((tau <= self.arm.u_min) | (tau >= self.arm.u_max)):
+            return super().taylor_terms(x, u)
+        f, Jx_arm, Ju_arm = self.arm.taylor_terms(x, tau)
+        Jx = Jx_arm.copy()
+        Jx[:, :n] -= Ju_arm * self.kp
+        Jx[:, n:] -= Ju_arm * self.kd
+        if self._g_hat_arm is not None:
+            Jx[:, :n] += Ju_arm @ self._g_hat_arm.gravity_jacobian(q)
+        return f, Jx, Ju_arm * self.kp
 
     def factorized(self, x):
         A0, B0, c0 = self.arm.factorized(x)

@@ -295,12 +295,34 @@ class PlanarChain(RigidArm):
         Ju[n:] = Dinv
         return Jx, Ju
 
+    def taylor_terms(self, x, u):
+        """``(f, df/dx, df/du)`` at ``(x, u)`` in one compiled call
+        (``slmpc.models._chain_taylor``) for this class itself; subclasses with their
+        own closed-form matrices (``TwoLink``, ``OneLink``), a non-finite point or a
+        mass matrix that is not positive definite take :meth:`dynamics` and
+        :meth:`jacobian` (the reference the tests compare the kernel with)."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        n = self.n
+        if type(self) is PlanarChain and x.shape == (2 * n,) and u.shape == (n,):
+            from ._chain_taylor import chain_taylor
+
+            f, Jx, Ju, ok = chain_taylor(self._M, self._mu, self.inertia, self.friction, self.g,
+                                         np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), u, _NO_GAINS,
+                                         _NO_GAINS, False, self.u_min, self.u_max)
+            if ok and np.isfinite(f.sum() + Jx.sum() + Ju.sum()):
+                return f, Jx, Ju
+        return super().taylor_terms(x, u)
+
     def joint_positions(self, q) -> np.ndarray:
         """Cartesian positions of the base, each joint and the tip: ``(..., n + 1, 2)``."""
         th = self._theta(np.asarray(q, dtype=float))
         steps = np.stack([self.l * np.cos(th), self.l * np.sin(th)], axis=-1)
         zero = np.zeros(steps.shape[:-2] + (1, 2))
         return np.concatenate([zero, np.cumsum(steps, axis=-2)], axis=-2)
+
+
+#: the torque-driven call of ``_chain_taylor.chain_taylor`` (no PD gains)
+_NO_GAINS = np.zeros(0)
 
 
 class TwoLink(PlanarChain):

@@ -437,8 +437,8 @@ class OCP:
         c = np.empty((H, nx))
         for k in range(H):
             if self.linearization == "taylor":
-                A[k], B[k] = self.model.jacobian(points[k], inputs[k])
-                c[k] = self.model.dynamics(points[k], inputs[k]) - A[k] @ points[k] - B[k] @ inputs[k]
+                f, A[k], B[k] = self.model.taylor_terms(points[k], inputs[k])
+                c[k] = f - A[k] @ points[k] - B[k] @ inputs[k]
             else:
                 A[k], B[k], c[k] = self.model.factorized(points[k])
             if disturbance is not None:
