@@ -30,8 +30,9 @@ from ..discretization import DISCRETIZATIONS, DiscreteBlocks
 from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, ShapeError, unknown_option
 from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
-from ..linearization.blocks import BlockIndex, full_block, partition_blocks
+from ..linearization.blocks import AffineBlocks, BlockIndex, full_block, partition_blocks
 from ..models.base import Model
+from ._coupled_torque_kernel import METHODS, OK, PADE6, coupled_torque_step
 from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
@@ -471,7 +472,11 @@ class OCP:
         a joint ``disturbance`` adds the constant ``F(x) d`` to every block."""
         factorization = None
         if self.linearization == "coupled_torque":
-            factorization = self.model.factorized(x)
+            fast, factorization = self._coupled_torque_compiled(data, x, u_start, disturbance)
+            if fast is not None:
+                return fast
+            if factorization is None:
+                factorization = self.model.factorized(x)
             lin = LINEARIZATIONS["coupled_torque"](self.model, x, u_start, index=data.index,
                                                    factorization=factorization)
         elif self.linearization == "fixed_state":
@@ -494,6 +499,45 @@ class OCP:
         data.step_model = (x, lin, Ad, Bd, cd)
         return DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd),
                               lin.index, self.dt, self.discretization)
+
+    def _coupled_torque_compiled(self, data: OCPData, x, u_start, disturbance):
+        """``(DiscreteBlocks or None, factorization or None)``: :meth:`discrete_model`
+        under Coupled Torque in one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`).
+
+        ``None`` leaves the step to the NumPy path (the reference; given the
+        factorization when one was made): for anything the kernel does not take as it
+        comes (a start that is not a float ``(nx,)``/``(nu,)`` array, a factorization
+        of other types or shapes) and whenever it met a non-finite value, so that the
+        same typed error names the same stage and matrix as before.
+        """
+        method = METHODS.get(self.discretization)
+        model = self.model
+        nx, nu = model.nx, model.nu
+        if method is None or not _float_vector(x, nx) or not _float_vector(u_start, nu):
+            return None, None
+        factorization = model.factorized(x)
+        if not (isinstance(factorization, tuple) and len(factorization) == 3):
+            return None, factorization
+        A, B, c = factorization
+        if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
+            return None, factorization
+        if disturbance is None:
+            extra = np.zeros(nx)
+        else:
+            extra = model.joint_force_from(x, factorization) @ disturbance
+            if not _float_vector(extra, nx):
+                return None, factorization
+        idx = data.index
+        Ab, Bb, cb, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs,
+                                                             self.dt, method, PADE6)
+        if status != OK:
+            return None, factorization
+        x_start = x.copy()
+        lin = AffineBlocks(Ab, Bb, cb, idx, nx, nu, "coupled_torque", x_start, u_start.copy())
+        # what the NumPy path leaves for the estimator (see there)
+        data.factorization = (x, factorization)
+        data.step_model = (x, lin, Ad, Bd, cd)
+        return DiscreteBlocks(Ad, Bd, cd, idx, self.dt, self.discretization), factorization
 
     def shift(self, data: OCPData, blocks: np.ndarray | None) -> np.ndarray | None:
         """The previous step's plan ``(J, S, nb)`` shifted by one step: the warm start
@@ -564,6 +608,16 @@ class OCPData:
     @property
     def block_inputs(self) -> int:
         return self.lo.shape[1]
+
+
+def _float_vector(v, n: int) -> bool:
+    """Whether ``v`` is already a C-contiguous float ``(n,)`` array (no conversion needed)."""
+    return type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (n,) and v.flags.c_contiguous
+
+
+def _float_array(M, shape: tuple[int, int]) -> bool:
+    """Whether ``M`` is already a C-contiguous float array of ``shape``."""
+    return type(M) is np.ndarray and M.dtype == np.float64 and M.shape == shape and M.flags.c_contiguous
 
 
 def _one_block(path) -> tuple:

@@ -1,0 +1,174 @@
+"""The Coupled-Torque step model in one compiled call (Numba).
+
+Every Coupled-Torque control step turns the model's factorization at the measured
+state into per-joint blocks (eq. 4.4: each joint's own blocks of ``A``, ``B``, the
+coupling frozen as a constant) and discretizes each block over ``dt``. In NumPy that is
+some thirty small array operations (gathers, two einsums, the augmented matrices of the
+exponential, four finiteness checks), most of their time call overhead for blocks of
+2 x 2. Here it is one call over the same arithmetic: the gathers and the coupling are
+plain loops, and the exponential is :func:`slmpc.discretization._expm._expm_one`
+itself, so ``Ad``, ``Bd``, ``cd`` are those of :func:`slmpc.discretization.zoh` on the
+same blocks (the coupling sums may round differently from BLAS's).
+
+:func:`slmpc.linearization.coupled_torque` followed by
+:func:`slmpc.discretization.zoh` (or ``euler``) stays the reference: the tests compare
+both, and :meth:`slmpc.problem.OCP.discrete_model` takes the reference path whenever
+this kernel reports a non-finite value, so that the error raised names the stage and
+matrix exactly as before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..discretization._expm import _PADE6, _expm_one
+
+#: status codes of :func:`coupled_torque_step`
+OK, NON_FINITE_START, NON_FINITE_LINEARIZATION, NON_FINITE_DISCRETIZATION = 0, 1, 2, 3
+#: discretization methods, as the kernel's ``method`` argument
+METHODS = {"zoh": 0, "euler": 1}
+PADE6 = _PADE6
+
+
+@njit(cache=True)
+def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
+    """Eq. (4.4)'s blocks of ``x' = A x + B u + c`` at ``(x, u)`` and their discretization.
+
+    Parameters
+    ----------
+    A : (nx, nx) array
+    B : (nx, nu) array
+    c : (nx,) array
+        The model's factorization at ``x``.
+    x : (nx,) array
+        The state the coupling is frozen at.
+    u : (nu,) array
+        The input being applied (the coupling's input).
+    extra : (nx,) array
+        A constant added to every block's affine term before discretizing (the joint
+        disturbance's ``F d``; zeros without one); not part of the returned ``cb``.
+    states, inputs : (J, ns), (J, nb) int arrays
+        The block index maps (-1 = padding).
+    dt : float
+    method : int
+        ``METHODS["zoh"]`` (the exact step) or ``METHODS["euler"]``.
+    coef : (7,) array
+        The Padé [6/6] coefficients (``PADE6``).
+
+    Returns
+    -------
+    Ab : (J, ns, ns) array
+    Bb : (J, ns, nb) array
+    cb : (J, ns) array
+        Each joint's own blocks and its frozen coupling ``(A x + B u + c) - Ab x_j -
+        Bb u_j`` (zero in padding), without ``extra``.
+    Ad : (J, ns, ns) array
+    Bd : (J, ns, nb) array
+    cd : (J, ns) array
+        The blocks with ``cb + extra`` discretized over ``dt``.
+    status : int
+        ``OK``, or the first stage that held a non-finite value: ``NON_FINITE_START``
+        (``x`` or ``u``), ``NON_FINITE_LINEARIZATION`` (``Ab``, ``Bb`` or ``cb + extra``),
+        ``NON_FINITE_DISCRETIZATION``; the outputs are then incomplete.
+    """
+    J, ns = states.shape
+    nb = inputs.shape[1]
+    nx, nu = x.shape[0], u.shape[0]
+    Ab = np.zeros((J, ns, ns))
+    Bb = np.zeros((J, ns, nb))
+    cb = np.zeros((J, ns))
+    Ad = np.zeros((J, ns, ns))
+    Bd = np.zeros((J, ns, nb))
+    cd = np.zeros((J, ns))
+    for i in range(nx):
+        if not np.isfinite(x[i]):
+            return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_START
+    for i in range(nu):
+        if not np.isfinite(u[i]):
+            return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_START
+    ct = np.zeros((J, ns))  # cb + extra: what is discretized
+    finite = True
+    for j in range(J):
+        for a in range(ns):
+            r = states[j, a]
+            if r < 0:
+                continue  # padded state: zero row
+            # the full right-hand side of this state, and this joint's own share of it
+            full = 0.0
+            for k in range(nx):
+                full += A[r, k] * x[k]
+            for k in range(nu):
+                full += B[r, k] * u[k]
+            full += c[r]
+            own = 0.0
+            for b in range(ns):
+                s = states[j, b]
+                if s >= 0:
+                    Ab[j, a, b] = A[r, s]
+                    own += A[r, s] * x[s]
+            own_u = 0.0
+            for b in range(nb):
+                s = inputs[j, b]
+                if s >= 0:
+                    Bb[j, a, b] = B[r, s]
+                    own_u += B[r, s] * u[s]
+            cb[j, a] = full - (own + own_u)
+            ct[j, a] = cb[j, a] + extra[r]
+            if not np.isfinite(ct[j, a]):
+                finite = False
+            for b in range(ns):
+                if not np.isfinite(Ab[j, a, b]):
+                    finite = False
+            for b in range(nb):
+                if not np.isfinite(Bb[j, a, b]):
+                    finite = False
+    if not finite:
+        return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_LINEARIZATION
+    if method == 1:
+        for j in range(J):
+            for a in range(ns):
+                for b in range(ns):
+                    Ad[j, a, b] = (1.0 if a == b else 0.0) + dt * Ab[j, a, b]
+                for b in range(nb):
+                    Bd[j, a, b] = dt * Bb[j, a, b]
+                cd[j, a] = dt * ct[j, a]
+    else:
+        # the augmented matrix [[A, B, c], [0, 0, 0]] dt of each block, as zoh builds it
+        m = ns + nb + 1
+        M = np.empty((m, m))
+        E = np.empty((m, m))
+        P = np.empty((m, m))
+        T = np.empty((m, m))
+        N = np.empty((m, m))
+        D = np.empty((m, m))
+        for j in range(J):
+            M[:, :] = 0.0
+            for a in range(ns):
+                for b in range(ns):
+                    M[a, b] = Ab[j, a, b] * dt
+                for b in range(nb):
+                    M[a, ns + b] = Bb[j, a, b] * dt
+                M[a, m - 1] = ct[j, a] * dt
+            for a in range(m):
+                for b in range(m):
+                    if not np.isfinite(M[a, b]):
+                        return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+            _expm_one(M, E, P, T, N, D, coef)
+            for a in range(ns):
+                for b in range(ns):
+                    Ad[j, a, b] = E[a, b]
+                for b in range(nb):
+                    Bd[j, a, b] = E[a, ns + b]
+                cd[j, a] = E[a, m - 1]
+    for j in range(J):
+        for a in range(ns):
+            if not np.isfinite(cd[j, a]):
+                return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+            for b in range(ns):
+                if not np.isfinite(Ad[j, a, b]):
+                    return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+            for b in range(nb):
+                if not np.isfinite(Bd[j, a, b]):
+                    return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+    return Ab, Bb, cb, Ad, Bd, cd, OK
