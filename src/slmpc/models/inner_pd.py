@@ -61,6 +61,11 @@ class InnerPD(Model):
         self.nu = arm.n
         self.kp = per_joint(kp, "kp", arm.n, positive=True)
         self.kd = per_joint(kd, "kd", arm.n, nonnegative=True)
+        # K = [K_p, K_d] is constant: made once, not in every step's factorization (the
+        # gains are read-only so that it cannot go stale)
+        self._gain = np.hstack([np.diag(self.kp), np.diag(self.kd)])
+        for arr in (self.kp, self.kd, self._gain):
+            arr.flags.writeable = False
         if isinstance(gravity_compensation, RigidArm):
             if gravity_compensation.n != arm.n:
                 raise ArgumentTypeError(
@@ -133,11 +138,11 @@ class InnerPD(Model):
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
     def factorized(self, x):
+        x = np.asarray(x, dtype=float)
         A0, B0, c0 = self.arm.factorized(x)
-        K = np.hstack([np.diag(self.kp), np.diag(self.kd)])  # [K_p, K_d]: u enters as K_p u
-        A = A0 - B0 @ K
+        A = A0 - B0 @ self._gain  # K = [K_p, K_d]: u enters as K_p u
         B = B0 * self.kp
-        c = c0 + B0 @ self._g_hat(np.asarray(x, dtype=float)[: self.n])
+        c = c0 + B0 @ self._g_hat(x[: self.n])
         return A, B, c
 
     def equilibrium_input(self, x_goal):
