@@ -73,7 +73,7 @@ def as_array(value, name: str, shape: tuple[int, ...] | None = None) -> np.ndarr
         ) from None
     if shape is not None and arr.shape != tuple(shape):
         raise ShapeError(f"{name} has shape {arr.shape}, expected {tuple(shape)}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: np.all's dispatch costs as much as the test
         raise ParameterError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
@@ -88,7 +88,7 @@ def as_state(x, name: str, nx: int) -> np.ndarray:
         raise ArgumentTypeError(f"{name} must be an array of numbers, got {type(x).__name__}") from None
     if arr.shape != (nx,):
         raise ShapeError(f"{name} has shape {arr.shape}, expected ({nx},) for a state of dimension {nx}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise NonFiniteStateError(f"{name} holds non-finite values: {arr.tolist()}")
     return arr
 

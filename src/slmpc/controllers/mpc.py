@@ -408,7 +408,8 @@ class MPC:
             if t1 == t0:
                 t1 = time.perf_counter()
         if result is not None:
-            u = np.clip(result.u0, self.ocp.u_min, self.ocp.u_max)
+            # np.clip's own semantics (NaN kept, bounds u_min <= u_max), without its dispatch
+            u = np.minimum(np.maximum(result.u0, self.ocp.u_min), self.ocp.u_max)
             if result.success and np.isfinite(u).all():
                 self.last_result = result
                 return self._finish(u, result, result.status, result.message, t0, t1, x)

@@ -608,7 +608,7 @@ class QPSolver(Solver):
                 warm = np.asarray(warm, dtype=float)
             except (TypeError, ValueError):
                 raise ArgumentTypeError(f"warm must be an array of numbers, got {type(warm).__name__}") from None
-            if np.all(np.isfinite(warm)):
+            if np.isfinite(warm).all():
                 return warm.reshape(J, S * nb), False
         return np.tile(problem.u_ref, (1, S)), True
 
