@@ -224,3 +224,35 @@ def test_compiled_chain_factorization_equals_the_numpy_form():
             for got, want in ((A, A0), (B, B0), (c, c0)):
                 np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(want).max()))
             np.testing.assert_allclose(A @ x + B @ u + c, arm.dynamics(x, u), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("compensation", ["own", "none", "other arm"])
+def test_compiled_inner_pd_factorization_equals_the_composition(compensation):
+    """InnerPD on a planar chain (one compiled call, PlanarChain.pd_factorized) against
+    the NumPy composition with the chain's factorization: A and B are the same
+    numbers, c agrees to rounding (exactly zero under the arm's own gravity)."""
+    rng = np.random.default_rng(5)
+    for n in (1, 3, 7):
+        arm = slmpc.robots.planar_chain(n, m=rng.uniform(0.5, 2.0, n), l=rng.uniform(0.2, 1.0, n), friction=0.2)
+        other = slmpc.robots.planar_chain(n, m=1.5, l=0.4)
+        gravity = {"own": True, "none": False, "other arm": other}[compensation]
+        model = slmpc.robots.inner_pd(arm, kp=rng.uniform(1.0, 20.0, n), kd=rng.uniform(0.0, 5.0, n),
+                                      gravity_compensation=gravity)
+        assert model._compiled == (compensation != "other arm")
+        for _ in range(3):
+            x, u = rng.standard_normal(2 * n), rng.standard_normal(n)
+            A, B, c = model.factorized(x)
+            A0, B0, c0 = model.composed_factorization(x)
+            np.testing.assert_array_equal(A, A0)
+            np.testing.assert_array_equal(B, B0)
+            np.testing.assert_allclose(c, c0, rtol=0, atol=1e-12 * max(1.0, np.abs(B0).max()))
+            np.testing.assert_allclose(A @ x + B @ u + c, model.dynamics(x, u), rtol=1e-9, atol=1e-9)
+
+
+def test_inner_pd_on_a_chain_subclass_composes_its_factorization():
+    """A two-link arm keeps its own closed form: the PD is composed with it."""
+    model = slmpc.robots.inner_pd(slmpc.robots.two_link(), kp=5.0, kd=1.0)
+    x = np.array([0.3, -0.2, 0.1, 0.4])
+    assert model.arm.pd_factorized(x, model.kp, model.kd, True) is None
+    for got, want in zip(model.factorized(x), model.composed_factorization(x)):
+        np.testing.assert_array_equal(got, want)

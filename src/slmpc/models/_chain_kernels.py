@@ -26,12 +26,9 @@ def _suffix_sums(X, out):
 
 
 @njit(cache=True)
-def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
-    """``(A (2n, 2n), B (2n, n), c (2n,))`` of ``x' = A x + B u + c`` at ``x = [q, q']``.
-
-    ``A = [[0, I], [0, -D^-1 (C + F_v)]]``, ``B = [[0], [D^-1]]``, ``c = [0; -D^-1 g]``
-    with ``M``, ``mu`` the chain's link-pair coefficients (see ``PlanarChain``).
-    """
+def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
+    """``(D^-1, D^-1 (C + F_v), D^-1 g, g)`` at ``x = [q, q']``: what both factorizations
+    below are made of."""
     n = q.shape[0]
     th = np.cumsum(q)
     w = np.cumsum(qd)
@@ -55,15 +52,52 @@ def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
     Dinv = np.linalg.inv(D)
     for a in range(n):
         C[a, a] += friction[a]
+    return Dinv, Dinv @ C, Dinv @ g, g
+
+
+@njit(cache=True)
+def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
+    """``(A (2n, 2n), B (2n, n), c (2n,))`` of ``x' = A x + B u + c`` at ``x = [q, q']``.
+
+    ``A = [[0, I], [0, -D^-1 (C + F_v)]]``, ``B = [[0], [D^-1]]``, ``c = [0; -D^-1 g]``
+    with ``M``, ``mu`` the chain's link-pair coefficients (see ``PlanarChain``).
+    """
+    n = q.shape[0]
+    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, q, qd)
     A = np.zeros((2 * n, 2 * n))
     B = np.zeros((2 * n, n))
     c = np.zeros(2 * n)
-    DC = Dinv @ C
-    Dg = Dinv @ g
     for i in range(n):
         A[i, n + i] = 1.0
         c[n + i] = -Dg[i]
         for j in range(n):
             A[n + i, n + j] = -DC[i, j]
             B[n + i, j] = Dinv[i, j]
+    return A, B, c
+
+
+@njit(cache=True)
+def chain_factorized_pd(M, mu, inertia, friction, gravity, q, qd, kp, kd, compensate):
+    """The factorization of the chain under the joint PD ``tau = K_p (u - q) - K_d q' +
+    g_hat(q)`` (:class:`slmpc.models.InnerPD`), ``g_hat`` the chain's own gravity
+    (``compensate``) or zero.
+
+    ``A = A0 - B0 [K_p, K_d]``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` of
+    :func:`chain_factorized`'s ``(A0, B0, c0)``, entry by entry: the products with the
+    diagonal gains are single products there too, so ``A`` and ``B`` are the same
+    numbers; ``c = -D^-1 g + D^-1 g_hat`` is exactly zero under compensation (the NumPy
+    composition leaves rounding there, its ``g_hat`` being computed apart).
+    """
+    n = q.shape[0]
+    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, q, qd)
+    A = np.zeros((2 * n, 2 * n))
+    B = np.zeros((2 * n, n))
+    c = np.zeros(2 * n)
+    for i in range(n):
+        A[i, n + i] = 1.0
+        c[n + i] = -Dg[i] + (Dg[i] if compensate else 0.0)
+        for j in range(n):
+            A[n + i, j] = 0.0 - Dinv[i, j] * kp[j]
+            A[n + i, n + j] = -DC[i, j] - Dinv[i, j] * kd[j]
+            B[n + i, j] = Dinv[i, j] * kp[j]
     return A, B, c

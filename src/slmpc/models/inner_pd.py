@@ -90,6 +90,10 @@ class InnerPD(Model):
         self.partition = arm.partition
         self.name = f"{arm.name}+inner_pd"
         self._clip = bool(np.any(np.isfinite(arm.u_min)) or np.any(np.isfinite(arm.u_max)))
+        # an arm with a compiled factorization under this PD (a planar chain), when
+        # g_hat is its own gravity or none: one call per step instead of the composition
+        self._compiled = callable(getattr(arm, "pd_factorized", None)) and \
+            (self._g_hat_arm is None or self._g_hat_arm is arm)
 
     # delegate the rigid-body terms, so analyses that need D, C, g work on wrapped arms
     def mass_matrix(self, q):
@@ -138,6 +142,19 @@ class InnerPD(Model):
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
     def factorized(self, x):
+        """``(A, B, c)`` of the module docstring at ``x``: the arm's compiled form under
+        the PD where it has one (:meth:`PlanarChain.pd_factorized
+        <slmpc.models.rigid.PlanarChain.pd_factorized>`), else the composition with the
+        arm's factorization (:meth:`composed_factorization`)."""
+        if self._compiled:
+            out = self.arm.pd_factorized(x, self.kp, self.kd, self._g_hat_arm is not None)
+            if out is not None:
+                return out
+        return self.composed_factorization(x)
+
+    def composed_factorization(self, x):
+        """``A = A0 - B0 K``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` on the arm's
+        ``(A0, B0, c0)`` (the reference of the compiled form)."""
         x = np.asarray(x, dtype=float)
         A0, B0, c0 = self.arm.factorized(x)
         A = A0 - B0 @ self._gain  # K = [K_p, K_d]: u enters as K_p u

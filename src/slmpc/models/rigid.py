@@ -231,6 +231,32 @@ class PlanarChain(RigidArm):
         return chain_factorized(self._M, self._mu, self.inertia, self.friction, self.g,
                                 np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]))
 
+    def pd_factorized(self, x, kp, kd, compensate: bool):
+        """The factorization under the joint PD of :class:`~slmpc.models.InnerPD`,
+        ``tau = K_p (u - q) - K_d q' + g_hat(q)`` with ``g_hat`` this chain's gravity
+        (``compensate``) or zero, in one compiled call (``slmpc.models._chain_kernels``);
+        ``None`` for subclasses, whose own :meth:`factorized` the PD then composes with.
+
+        Parameters
+        ----------
+        x : (2n,) array
+        kp, kd : (n,) arrays
+            The PD gains.
+        compensate : bool
+
+        Returns
+        -------
+        (A (2n, 2n), B (2n, n), c (2n,)) or None
+        """
+        if type(self) is not PlanarChain:
+            return None
+        from ._chain_kernels import chain_factorized_pd
+
+        x = np.asarray(x, dtype=float)
+        n = self.n
+        return chain_factorized_pd(self._M, self._mu, self.inertia, self.friction, self.g,
+                                   np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), kp, kd, compensate)
+
     def mass_matrix(self, q):
         th = self._theta(np.asarray(q, dtype=float))
         Dth = self._M * np.cos(th[..., :, None] - th[..., None, :]) + np.diag(self.inertia)
