@@ -57,7 +57,8 @@ class BlockIndex:
             idx = self.states if kind == "x" else self.inputs
             gather = self._gathers[kind] = (np.maximum(idx, 0), idx >= 0, bool((idx >= 0).all()))
         flat, mask, dense = gather
-        out = np.asarray(v, dtype=float)[..., flat]
+        # take along the last axis is v[..., flat] without the fancy-indexing set-up
+        out = np.asarray(v, dtype=float).take(flat, axis=-1)
         return out if dense else np.where(mask, out, 0.0)
 
     def scatter_state(self, xb: np.ndarray, nx: int) -> np.ndarray:

@@ -77,9 +77,9 @@ def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
 
 
 @njit(cache=True)
-def chain_factorized_pd(M, mu, inertia, friction, gravity, q, qd, kp, kd, compensate):
-    """The factorization of the chain under the joint PD ``tau = K_p (u - q) - K_d q' +
-    g_hat(q)`` (:class:`slmpc.models.InnerPD`), ``g_hat`` the chain's own gravity
+def chain_factorized_pd(M, mu, inertia, friction, gravity, x, kp, kd, compensate):
+    """The factorization of the chain at ``x = [q, q'] (2n,)`` under the joint PD
+    ``tau = K_p (u - q) - K_d q' + g_hat(q)`` (:class:`slmpc.models.InnerPD`), ``g_hat`` the chain's own gravity
     (``compensate``) or zero.
 
     ``A = A0 - B0 [K_p, K_d]``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` of
@@ -88,8 +88,8 @@ def chain_factorized_pd(M, mu, inertia, friction, gravity, q, qd, kp, kd, compen
     numbers; ``c = -D^-1 g + D^-1 g_hat`` is exactly zero under compensation (the NumPy
     composition leaves rounding there, its ``g_hat`` being computed apart).
     """
-    n = q.shape[0]
-    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, q, qd)
+    n = M.shape[0]
+    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, x[:n], x[n:])
     A = np.zeros((2 * n, 2 * n))
     B = np.zeros((2 * n, n))
     c = np.zeros(2 * n)

@@ -24,7 +24,7 @@ from abc import abstractmethod
 import numpy as np
 
 from .._validate import bounds_pair, checked_keywords, per_joint, positive_float, positive_int
-from ..errors import ParameterError
+from ..errors import ParameterError, ShapeError
 from ..limits import check_chain
 from .base import JointBlock, Model
 
@@ -252,10 +252,10 @@ class PlanarChain(RigidArm):
             return None
         from ._chain_kernels import chain_factorized_pd
 
-        x = np.asarray(x, dtype=float)
-        n = self.n
-        return chain_factorized_pd(self._M, self._mu, self.inertia, self.friction, self.g,
-                                   np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), kp, kd, compensate)
+        x = np.ascontiguousarray(x, dtype=float)
+        if x.shape != (2 * self.n,):  # the kernel reads x[:n] and x[n:] unchecked
+            raise ShapeError(f"x has shape {x.shape}, expected ({2 * self.n},)")
+        return chain_factorized_pd(self._M, self._mu, self.inertia, self.friction, self.g, x, kp, kd, compensate)
 
     def mass_matrix(self, q):
         th = self._theta(np.asarray(q, dtype=float))

@@ -133,7 +133,8 @@ class SolveResult:
     info: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        self.status = Status(self.status)
+        if type(self.status) is not Status:  # Enum's call costs as much for a member
+            self.status = Status(self.status)
 
     @property
     def success(self) -> bool:

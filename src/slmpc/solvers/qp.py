@@ -64,7 +64,7 @@ BACKENDS = ("auto", "osqp", "batched", "daqp")
 OSQP_INFTY = 1e30
 #: default (eps_abs, eps_rel) per backend
 _DEFAULT_EPS = {"osqp": (1e-7, 1e-7), "batched": (1e-9, 1e-10)}
-_BATCHED_STATUS = {0: "solved", 1: "max_iterations", 2: "solver_failed", 3: "solver_failed"}
+_BATCHED_STATUS = {0: Status.SOLVED, 1: Status.MAX_ITERATIONS, 2: Status.SOLVER_FAILED, 3: Status.SOLVER_FAILED}
 _ARMIJO = 1e-4
 _MAX_HALVINGS = 30
 #: projected Newton iterations before the active-set method takes over
