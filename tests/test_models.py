@@ -228,9 +228,10 @@ def test_compiled_chain_factorization_equals_the_numpy_form():
 
 @pytest.mark.parametrize("compensation", ["own", "none", "other arm"])
 def test_compiled_inner_pd_factorization_equals_the_composition(compensation):
-    """InnerPD on a planar chain (one compiled call, PlanarChain.pd_factorized) against
-    the NumPy composition with the chain's factorization: A and B are the same
-    numbers, c agrees to rounding (exactly zero under the arm's own gravity)."""
+    """InnerPD on a planar chain (one compiled call, PlanarChain.pd_factorized, its
+    D^-1 by a Cholesky factorization) against the NumPy composition with the chain's
+    factorization (LAPACK's inverse): the same to rounding (c exactly zero under the
+    arm's own gravity)."""
     rng = np.random.default_rng(5)
     for n in (1, 3, 7):
         arm = slmpc.robots.planar_chain(n, m=rng.uniform(0.5, 2.0, n), l=rng.uniform(0.2, 1.0, n), friction=0.2)
@@ -243,9 +244,10 @@ def test_compiled_inner_pd_factorization_equals_the_composition(compensation):
             x, u = rng.standard_normal(2 * n), rng.standard_normal(n)
             A, B, c = model.factorized(x)
             A0, B0, c0 = model.composed_factorization(x)
-            np.testing.assert_array_equal(A, A0)
-            np.testing.assert_array_equal(B, B0)
-            np.testing.assert_allclose(c, c0, rtol=0, atol=1e-12 * max(1.0, np.abs(B0).max()))
+            for got, want in ((A, A0), (B, B0), (c, c0)):
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, np.abs(A0).max()))
+            if compensation == "own":
+                assert not c.any()
             np.testing.assert_allclose(A @ x + B @ u + c, model.dynamics(x, u), rtol=1e-9, atol=1e-9)
 
 
@@ -256,3 +258,13 @@ def test_inner_pd_on_a_chain_subclass_composes_its_factorization():
     assert model.arm.pd_factorized(x, model.kp, model.kd, True) is None
     for got, want in zip(model.factorized(x), model.composed_factorization(x)):
         np.testing.assert_array_equal(got, want)
+
+
+def test_compiled_inner_pd_factorization_fails_as_the_composition_on_a_non_finite_state():
+    """A NaN angle makes the mass matrix NaN: the Cholesky factorization gives up and
+    LAPACK's inverse raises, as in the composition with the chain's factorization."""
+    model = slmpc.robots.inner_pd(slmpc.robots.planar_chain(3), kp=5.0, kd=1.0)
+    x = np.array([np.nan, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for factorization in (model.factorized, model.composed_factorization):
+        with pytest.raises(np.linalg.LinAlgError, match="must not contain infs or NaNs"):
+            factorization(x)

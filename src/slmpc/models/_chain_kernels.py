@@ -4,8 +4,8 @@
 through absolute angles, ``X = L^T X_theta L`` with ``L`` the lower-triangular ones; in
 NumPy a step's factorization is some twenty small array operations. Here it is one call:
 the products with ``L`` are suffix sums (``(L^T X L)[i, j] = sum_{a >= i, b >= j}
-X[a, b]``), and ``D`` is inverted once. The NumPy methods stay the reference (the tests
-compare both).
+X[a, b]``), and ``D`` is inverted once (for the inner PD by a Cholesky factorization in
+plain loops). The NumPy methods stay the reference (the tests compare both).
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ def _suffix_sums(X, out):
 
 
 @njit(cache=True)
-def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
-    """``(D^-1, D^-1 (C + F_v), D^-1 g, g)`` at ``x = [q, q']``: what both factorizations
-    below are made of."""
+def _chain_matrices(M, mu, inertia, friction, gravity, q, qd):
+    """``(D, C + F_v, g)`` at ``x = [q, q']``."""
     n = q.shape[0]
     th = np.cumsum(q)
     w = np.cumsum(qd)
@@ -49,10 +48,63 @@ def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
     for a in range(n - 1, -1, -1):
         acc += gravity * mu[a] * np.cos(th[a])
         g[a] = acc
-    Dinv = np.linalg.inv(D)
     for a in range(n):
         C[a, a] += friction[a]
-    return Dinv, Dinv @ C, Dinv @ g, g
+    return D, C, g
+
+
+@njit(cache=True)
+def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
+    """``(D^-1, D^-1 (C + F_v), D^-1 g)`` at ``x = [q, q']`` by LAPACK's inverse and
+    BLAS's products."""
+    D, C, g = _chain_matrices(M, mu, inertia, friction, gravity, q, qd)
+    Dinv = np.linalg.inv(D)
+    return Dinv, Dinv @ C, Dinv @ g
+
+
+@njit(cache=True)
+def _cholesky_terms(D, C, g):
+    """``(D^-1, D^-1 C, D^-1 g, ok)`` by a Cholesky factorization of the (symmetric
+    positive definite) mass matrix and triangular solves on ``[I, C, g]``, in plain
+    loops: no LAPACK or BLAS call, whose set-up costs more than this arithmetic on a
+    few joints and much more when the control loop finds it out of cache.
+    ``ok`` is False where a pivot is not positive (or not finite): the caller then
+    takes LAPACK's inverse, as :func:`chain_factorized` does."""
+    n = D.shape[0]
+    L = np.zeros((n, n))
+    X = np.zeros((n, 2 * n + 1))
+    for a in range(n):
+        for b in range(a + 1):
+            acc = D[a, b]
+            for k in range(b):
+                acc -= L[a, k] * L[b, k]
+            if a == b:
+                if not (acc > 0.0 and acc < np.inf):
+                    return X[:, :n], X[:, n:2 * n], X[:, 2 * n], False
+                L[a, a] = np.sqrt(acc)
+            else:
+                L[a, b] = acc / L[b, b]
+    for a in range(n):
+        X[a, a] = 1.0
+        for b in range(n):
+            X[a, n + b] = C[a, b]
+        X[a, 2 * n] = g[a]
+    m = 2 * n + 1
+    for col in range(m):  # L Y = R, then L' X = Y, column by column
+        for a in range(n):
+            acc = X[a, col]
+            for k in range(a):
+                acc -= L[a, k] * X[k, col]
+            X[a, col] = acc / L[a, a]
+        for a in range(n - 1, -1, -1):
+            acc = X[a, col]
+            for k in range(a + 1, n):
+                acc -= L[k, a] * X[k, col]
+            X[a, col] = acc / L[a, a]
+    for a in range(n):
+        if not np.isfinite(X[a, a]):
+            return X[:, :n], X[:, n:2 * n], X[:, 2 * n], False
+    return X[:, :n], X[:, n:2 * n], X[:, 2 * n], True
 
 
 @njit(cache=True)
@@ -63,7 +115,7 @@ def chain_factorized(M, mu, inertia, friction, gravity, q, qd):
     with ``M``, ``mu`` the chain's link-pair coefficients (see ``PlanarChain``).
     """
     n = q.shape[0]
-    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, q, qd)
+    Dinv, DC, Dg = _chain_terms(M, mu, inertia, friction, gravity, q, qd)
     A = np.zeros((2 * n, 2 * n))
     B = np.zeros((2 * n, n))
     c = np.zeros(2 * n)
@@ -83,13 +135,18 @@ def chain_factorized_pd(M, mu, inertia, friction, gravity, x, kp, kd, compensate
     (``compensate``) or zero.
 
     ``A = A0 - B0 [K_p, K_d]``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` of
-    :func:`chain_factorized`'s ``(A0, B0, c0)``, entry by entry: the products with the
-    diagonal gains are single products there too, so ``A`` and ``B`` are the same
-    numbers; ``c = -D^-1 g + D^-1 g_hat`` is exactly zero under compensation (the NumPy
+    :func:`chain_factorized`'s ``(A0, B0, c0)``, entry by entry, with ``D^-1`` and its
+    products from :func:`_cholesky_terms` (the same numbers to rounding);
+    ``c = -D^-1 g + D^-1 g_hat`` is exactly zero under compensation (the NumPy
     composition leaves rounding there, its ``g_hat`` being computed apart).
     """
     n = M.shape[0]
-    Dinv, DC, Dg, _ = _chain_terms(M, mu, inertia, friction, gravity, x[:n], x[n:])
+    D, C, g = _chain_matrices(M, mu, inertia, friction, gravity, x[:n], x[n:])
+    Dinv, DC, Dg, ok = _cholesky_terms(D, C, g)
+    if not ok:
+        Dinv = np.linalg.inv(D)
+        DC = Dinv @ C
+        Dg = Dinv @ g
     A = np.zeros((2 * n, 2 * n))
     B = np.zeros((2 * n, n))
     c = np.zeros(2 * n)
