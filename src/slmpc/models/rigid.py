@@ -26,6 +26,7 @@ import numpy as np
 from .._validate import bounds_pair, checked_keywords, per_joint, positive_float, positive_int
 from ..errors import ParameterError, ShapeError
 from ..limits import check_chain
+from ._chain_kernels import chain_factorized_pd
 from .base import JointBlock, Model
 
 
@@ -250,8 +251,6 @@ class PlanarChain(RigidArm):
         """
         if type(self) is not PlanarChain:
             return None
-        from ._chain_kernels import chain_factorized_pd
-
         x = np.ascontiguousarray(x, dtype=float)
         if x.shape != (2 * self.n,):  # the kernel reads x[:n] and x[n:] unchecked
             raise ShapeError(f"x has shape {x.shape}, expected ({2 * self.n},)")
