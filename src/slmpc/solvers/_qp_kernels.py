@@ -645,6 +645,11 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     residual : (J,) array
     unbounded : bool
         Every (non-padding) bound infinite: each block solved by one Cholesky solve.
+    worst, most_iterations : int
+        ``status.max()`` and ``iterations.max()``.
+    largest_residual : float
+        ``residual.max()`` (NaN if one is): the caller needs these three, and a NumPy
+        reduction each costs more than the whole loop here.
     """
     J, ns, nb = Bd.shape
     H = seg.shape[0]
@@ -725,4 +730,12 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
             for a in range(nb):
                 if inputs[j, a] >= 0:
                     u[s, inputs[j, a]] = z[s * nb + a]
-    return Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded
+    worst, most_iterations, largest_residual = status[0], iterations[0], residual[0]
+    for j in range(1, J):
+        worst = max(worst, status[j])
+        most_iterations = max(most_iterations, iterations[j])
+        if np.isnan(residual[j]) or residual[j] > largest_residual:  # NaN stays, as in np.max
+            if not np.isnan(largest_residual):
+                largest_residual = residual[j]
+    return (Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded, worst,
+            most_iterations, largest_residual)

@@ -336,16 +336,17 @@ def _kernels():
     return _qp_kernels
 
 
-def _batched_outcome(block_iterations, codes, n):
-    """``(iterations, status, success, message)`` of a batched solve."""
-    worst = int(codes.max())
+def _batched_outcome(block_iterations, codes, n, worst=None, iterations=None):
+    """``(iterations, status, success, message)`` of a batched solve; ``worst`` and
+    ``iterations``, the largest code and iteration count, when the kernel gave them."""
+    worst = int(codes.max()) if worst is None else worst
     status = _BATCHED_STATUS[worst]
     message = f"projected Newton on {len(codes)} block(s) of {n} variables: {status}"
     if worst:
         message += f" in block(s) {np.flatnonzero(codes == worst).tolist()}"
     if worst == 3:
         message += " (the condensed QP holds non-finite values)"
-    return int(block_iterations.max()), status, worst == 0, message
+    return (int(block_iterations.max()) if iterations is None else iterations), status, worst == 0, message
 
 
 #: OSQP's status strings -> slmpc's statuses (anything else: solver_failed); the raw
@@ -698,16 +699,18 @@ class QPSolver(Solver):
         """The fused compiled path: condense, solve and roll out every block in one call."""
         model, index = problem.model, problem.index
         S = problem.segments
-        Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded = _kernels().solve_blocks(
+        (Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded, worst, most_iterations,
+         largest_residual) = _kernels().solve_blocks(
             model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R,
             problem.Q_f, problem.lo, problem.hi, index.states, index.inputs, segment_layout(problem.horizon, S)[0],
             S, problem.nx, problem.nu, z0, *self.tolerances("batched"), self.max_iter)
         n = S * problem.block_inputs
-        if unbounded and codes.max() == 0:
+        if unbounded and worst == 0:
             iterations, status, success, message = 0, "solved", True, "closed form (every bound infinite)"
         else:
-            iterations, status, success, message = _batched_outcome(block_iterations, codes, n)
-        info = {"backend": "closed_form" if unbounded else "batched", "jit": True, "residual": float(residual.max()),
+            iterations, status, success, message = _batched_outcome(block_iterations, codes, n, worst,
+                                                                    most_iterations)
+        info = {"backend": "closed_form" if unbounded else "batched", "jit": True, "residual": largest_residual,
                 "block_iterations": block_iterations, "block_costs": costs}
         if not success:
             if not np.all(np.isfinite(u)):
