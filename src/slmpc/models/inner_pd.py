@@ -142,10 +142,10 @@ class InnerPD(Model):
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
     def factorized(self, x):
-        """``(A, B, c)`` of the module docstring at ``x``: the arm's compiled form under
-        the PD where it has one (:meth:`PlanarChain.pd_factorized
-        <slmpc.models.rigid.PlanarChain.pd_factorized>`), else the composition with the
-        arm's factorization (:meth:`composed_factorization`)."""
+        """``(A (2n, 2n), B (2n, n), c (2n,))`` of the module docstring at ``x (2n,)``:
+        the arm's compiled form under the PD where it has one
+        (:meth:`PlanarChain.pd_factorized <slmpc.models.rigid.PlanarChain.pd_factorized>`),
+        else the composition with the arm's factorization (:meth:`composed_factorization`)."""
         if self._compiled:
             out = self.arm.pd_factorized(x, self.kp, self.kd, self._g_hat_arm is not None)
             if out is not None:
@@ -153,8 +153,9 @@ class InnerPD(Model):
         return self.composed_factorization(x)
 
     def composed_factorization(self, x):
-        """``A = A0 - B0 K``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` on the arm's
-        ``(A0, B0, c0)`` (the reference of the compiled form)."""
+        """``A = A0 - B0 K``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` (shapes as
+        :meth:`factorized`) on the arm's ``(A0, B0, c0)`` at ``x (2n,)``: the reference
+        of the compiled form, and the form of every other arm."""
         x = np.asarray(x, dtype=float)
         A0, B0, c0 = self.arm.factorized(x)
         A = A0 - B0 @ self._gain  # K = [K_p, K_d]: u enters as K_p u

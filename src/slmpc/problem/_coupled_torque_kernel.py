@@ -87,7 +87,6 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
     for i in range(nu):
         if not np.isfinite(u[i]):
             return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_START
-    ct = np.zeros((J, ns))  # cb + extra: what is discretized
     finite = True
     for j in range(J):
         for a in range(ns):
@@ -114,8 +113,8 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
                     Bb[j, a, b] = B[r, s]
                     own_u += B[r, s] * u[s]
             cb[j, a] = full - (own + own_u)
-            ct[j, a] = cb[j, a] + extra[r]
-            if not np.isfinite(ct[j, a]):
+            # what is discretized: cb + extra, made again where needed (the same sum)
+            if not np.isfinite(cb[j, a] + extra[r]):
                 finite = False
             for b in range(ns):
                 if not np.isfinite(Ab[j, a, b]):
@@ -132,24 +131,24 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
                     Ad[j, a, b] = (1.0 if a == b else 0.0) + dt * Ab[j, a, b]
                 for b in range(nb):
                     Bd[j, a, b] = dt * Bb[j, a, b]
-                cd[j, a] = dt * ct[j, a]
+                r = states[j, a]
+                cd[j, a] = dt * (cb[j, a] + extra[r]) if r >= 0 else 0.0
     else:
         # the augmented matrix [[A, B, c], [0, 0, 0]] dt of each block, as zoh builds it
         m = ns + nb + 1
-        M = np.empty((m, m))
-        E = np.empty((m, m))
-        P = np.empty((m, m))
-        T = np.empty((m, m))
-        N = np.empty((m, m))
-        D = np.empty((m, m))
+        work = np.empty((6, m, m))  # one allocation for the exponential's six buffers
+        M, E, P, T, N, D = work[0], work[1], work[2], work[3], work[4], work[5]
         for j in range(J):
             M[:, :] = 0.0
             for a in range(ns):
+                r = states[j, a]
+                if r < 0:
+                    continue  # padded state: zero row
                 for b in range(ns):
                     M[a, b] = Ab[j, a, b] * dt
                 for b in range(nb):
                     M[a, ns + b] = Bb[j, a, b] * dt
-                M[a, m - 1] = ct[j, a] * dt
+                M[a, m - 1] = (cb[j, a] + extra[r]) * dt
             for a in range(m):
                 for b in range(m):
                     if not np.isfinite(M[a, b]):
