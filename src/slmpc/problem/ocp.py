@@ -395,24 +395,10 @@ class OCP:
             if self.coupling_iterations else None
         blocks = (None, None) if path is None else \
             (idx.gather_state(path[0]).transpose(1, 0, 2).copy(), idx.gather_input(path[1]).transpose(1, 0, 2).copy())
-        x_ref, u_ref = self._goal_blocks(data, x_goal, u_goal)
-        return LinearProblem(disc, idx.gather_state(x), x_ref, u_ref,
+        return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
                              data.Q, data.R, Q_f_blocks, data.lo, data.hi, self.horizon, self.segments,
                              self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks,
                              state_limits=data.state_limits)
-
-    def _goal_blocks(self, data: OCPData, x_goal: np.ndarray, u_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(x_ref (J, ns), u_ref (J, nb))``: the goal and its input by blocks, read-only,
-        gathered once per goal (every step of a fixed goal shares them, as it shares
-        the weights)."""
-        key = (np.asarray(x_goal, dtype=float).tobytes(), np.asarray(u_goal, dtype=float).tobytes())
-        cached = data.goal_blocks
-        if cached is None or cached[0] != key:
-            x_ref, u_ref = data.index.gather_state(x_goal), data.index.gather_input(u_goal)
-            for arr in (x_ref, u_ref):
-                arr.flags.writeable = False
-            cached = data.goal_blocks = (key, x_ref, u_ref)
-        return cached[1], cached[2]
 
     def _path(self, reference, disturbance):
         """A reference window, checked, and shifted under a disturbance by the target's
@@ -589,9 +575,6 @@ class OCPData:
         on the grid ``t = i dt`` (:meth:`OCP.reference_window`).
     terminal_cache : tuple or None
         ``(x_goal, Q_f, Q_f by blocks)`` under ``terminal="lqr"`` (:meth:`OCP.terminal_weight`).
-    goal_blocks : tuple or None
-        ``(key, x_ref (J, ns), u_ref (J, nb))``: the last goal and its input by blocks
-        (read-only), which the step problems of that goal share.
     sensitivity : tuple or None
         ``(goal key, (u_0, S) or None)``: the goal's equilibrium input and its
         sensitivity to a joint disturbance (:meth:`Model.equilibrium_sensitivity
@@ -614,7 +597,6 @@ class OCPData:
     step_model: tuple | None = None
     reference_cache: tuple | None = None
     terminal_cache: tuple | None = None
-    goal_blocks: tuple | None = None
     sensitivity: tuple | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
