@@ -61,6 +61,11 @@ class InnerPD(Model):
         self.nu = arm.n
         self.kp = per_joint(kp, "kp", arm.n, positive=True)
         self.kd = per_joint(kd, "kd", arm.n, nonnegative=True)
+        # K = [K_p, K_d] is constant: made once, not in every step's factorization (the
+        # gains are read-only so that it cannot go stale)
+        self._gain = np.hstack([np.diag(self.kp), np.diag(self.kd)])
+        for arr in (self.kp, self.kd, self._gain):
+            arr.flags.writeable = False
         if isinstance(gravity_compensation, RigidArm):
             if gravity_compensation.n != arm.n:
                 raise ArgumentTypeError(
@@ -85,6 +90,10 @@ class InnerPD(Model):
         self.partition = arm.partition
         self.name = f"{arm.name}+inner_pd"
         self._clip = bool(np.any(np.isfinite(arm.u_min)) or np.any(np.isfinite(arm.u_max)))
+        # an arm with a compiled factorization under this PD (a planar chain), when
+        # g_hat is its own gravity or none: one call per step instead of the composition
+        self._compiled = callable(getattr(arm, "pd_factorized", None)) and \
+            (self._g_hat_arm is None or self._g_hat_arm is arm)
 
     # delegate the rigid-body terms, so analyses that need D, C, g work on wrapped arms
     def mass_matrix(self, q):
@@ -164,11 +173,25 @@ class InnerPD(Model):
         return f, Jx, Ju_arm * self.kp
 
     def factorized(self, x):
+        """``(A (2n, 2n), B (2n, n), c (2n,))`` of the module docstring at ``x (2n,)``:
+        the arm's compiled form under the PD where it has one
+        (:meth:`PlanarChain.pd_factorized <slmpc.models.rigid.PlanarChain.pd_factorized>`),
+        else the composition with the arm's factorization (:meth:`composed_factorization`)."""
+        if self._compiled:
+            out = self.arm.pd_factorized(x, self.kp, self.kd, self._g_hat_arm is not None)
+            if out is not None:
+                return out
+        return self.composed_factorization(x)
+
+    def composed_factorization(self, x):
+        """``A = A0 - B0 K``, ``B = B0 K_p``, ``c = c0 + B0 g_hat`` (shapes as
+        :meth:`factorized`) on the arm's ``(A0, B0, c0)`` at ``x (2n,)``: the reference
+        of the compiled form, and the form of every other arm."""
+        x = np.asarray(x, dtype=float)
         A0, B0, c0 = self.arm.factorized(x)
-        K = np.hstack([np.diag(self.kp), np.diag(self.kd)])  # [K_p, K_d]: u enters as K_p u
-        A = A0 - B0 @ K
+        A = A0 - B0 @ self._gain  # K = [K_p, K_d]: u enters as K_p u
         B = B0 * self.kp
-        c = c0 + B0 @ self._g_hat(np.asarray(x, dtype=float)[: self.n])
+        c = c0 + B0 @ self._g_hat(x[: self.n])
         return A, B, c
 
     def equilibrium_input(self, x_goal):

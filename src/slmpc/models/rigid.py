@@ -24,8 +24,9 @@ from abc import abstractmethod
 import numpy as np
 
 from .._validate import bounds_pair, checked_keywords, per_joint, positive_float, positive_int
-from ..errors import ParameterError
+from ..errors import ParameterError, ShapeError
 from ..limits import check_chain
+from ._chain_kernels import chain_factorized_pd
 from .base import JointBlock, Model
 
 
@@ -230,6 +231,30 @@ class PlanarChain(RigidArm):
         n = self.n
         return chain_factorized(self._M, self._mu, self.inertia, self.friction, self.g,
                                 np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]))
+
+    def pd_factorized(self, x, kp, kd, compensate: bool):
+        """The factorization under the joint PD of :class:`~slmpc.models.InnerPD`,
+        ``tau = K_p (u - q) - K_d q' + g_hat(q)`` with ``g_hat`` this chain's gravity
+        (``compensate``) or zero, in one compiled call (``slmpc.models._chain_kernels``);
+        ``None`` for subclasses, whose own :meth:`factorized` the PD then composes with.
+
+        Parameters
+        ----------
+        x : (2n,) array
+        kp, kd : (n,) arrays
+            The PD gains.
+        compensate : bool
+
+        Returns
+        -------
+        (A (2n, 2n), B (2n, n), c (2n,)) or None
+        """
+        if type(self) is not PlanarChain:
+            return None
+        x = np.ascontiguousarray(x, dtype=float)
+        if x.shape != (2 * self.n,):  # the kernel reads x[:n] and x[n:] unchecked
+            raise ShapeError(f"x has shape {x.shape}, expected ({2 * self.n},)")
+        return chain_factorized_pd(self._M, self._mu, self.inertia, self.friction, self.g, x, kp, kd, compensate)
 
     def mass_matrix(self, q):
         th = self._theta(np.asarray(q, dtype=float))
