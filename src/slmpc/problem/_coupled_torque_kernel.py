@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..discretization import BLOCK_FORM_SIZE
+from ..discretization._block_expm import PADE13, zoh_augmented
 from ..discretization._expm import _PADE6, _expm_one
 
 #: status codes of :func:`coupled_torque_step`
@@ -32,7 +34,7 @@ PADE6 = _PADE6
 
 
 @njit(cache=True)
-def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
+def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, coef13):
     """Eq. (4.4)'s blocks of ``x' = A x + B u + c`` at ``(x, u)`` and their discretization.
 
     Parameters
@@ -54,7 +56,11 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
     method : int
         ``METHODS["zoh"]`` (the exact step) or ``METHODS["euler"]``.
     coef : (7,) array
-        The Padé [6/6] coefficients (``PADE6``).
+        The Padé [6/6] coefficients (``PADE6``): the whole augmented matrix of blocks
+        under ``BLOCK_FORM_SIZE`` states, as :func:`slmpc.discretization.zoh` does.
+    coef13 : (14,) array
+        The Padé [13/13] coefficients (``PADE13``): the augmented matrix of larger
+        blocks by its blocks (``_block_expm.zoh_augmented``), as ``zoh`` does too.
 
     Returns
     -------
@@ -133,6 +139,25 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef):
                     Bd[j, a, b] = dt * Bb[j, a, b]
                 r = states[j, a]
                 cd[j, a] = dt * (cb[j, a] + extra[r]) if r >= 0 else 0.0
+    elif ns >= BLOCK_FORM_SIZE:  # by the blocks of the augmented matrix, as zoh does
+        Ablk = np.zeros((ns, ns))
+        G = np.zeros((ns, nb + 1))
+        out = np.empty((ns, ns + nb + 1))
+        for j in range(J):
+            for a in range(ns):
+                r = states[j, a]
+                for b in range(ns):
+                    Ablk[a, b] = Ab[j, a, b] if r >= 0 else 0.0
+                for b in range(nb):
+                    G[a, b] = Bb[j, a, b] if r >= 0 else 0.0
+                G[a, nb] = cb[j, a] + extra[r] if r >= 0 else 0.0
+            zoh_augmented(Ablk, G, dt, coef13, out)  # NaN where non-finite: caught below
+            for a in range(ns):
+                for b in range(ns):
+                    Ad[j, a, b] = out[a, b]
+                for b in range(nb):
+                    Bd[j, a, b] = out[a, ns + b]
+                cd[j, a] = out[a, ns + nb]
     else:
         # the augmented matrix [[A, B, c], [0, 0, 0]] dt of each block, as zoh builds it
         m = ns + nb + 1

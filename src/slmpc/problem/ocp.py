@@ -34,7 +34,7 @@ from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
 from ..linearization.blocks import AffineBlocks, BlockIndex, full_block, partition_blocks
 from ..models.base import Model
-from ._coupled_torque_kernel import METHODS, OK, PADE6, coupled_torque_step
+from ._coupled_torque_kernel import METHODS, OK, PADE6, PADE13, coupled_torque_step
 from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
@@ -535,7 +535,7 @@ class OCP:
                 return None, factorization
         idx = data.index
         Ab, Bb, cb, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs,
-                                                             self.dt, method, PADE6)
+                                                             self.dt, method, PADE6, PADE13)
         if status != OK:
             return None, factorization
         x_start = x.copy()
