@@ -1,8 +1,9 @@
-"""The compiled Coupled-Torque step model against its NumPy reference.
+"""The compiled Coupled-Torque and Fixed-State step models against their NumPy reference.
 
-:meth:`slmpc.problem.OCP.discrete_model` makes a Coupled-Torque step in one compiled
-call (:mod:`slmpc.problem._coupled_torque_kernel`); the reference is
-:func:`slmpc.linearization.coupled_torque` then :data:`slmpc.discretization.DISCRETIZATIONS`.
+:meth:`slmpc.problem.OCP.discrete_model` makes a Coupled-Torque or Fixed-State step in
+one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`); the reference is
+:func:`slmpc.linearization.coupled_torque` (or ``fixed_state``) then
+:data:`slmpc.discretization.DISCRETIZATIONS`.
 Both must give the same blocks to rounding, on every model's layout (padded or not),
 under both discretizations, with and without a joint disturbance, and the same typed
 errors when something is not finite.
@@ -51,7 +52,10 @@ def _padded_model():
 def _reference(ocp, data, x, u, d=None):
     """``(lin, Ad, Bd, cd)`` of the NumPy path (what ``discrete_model`` did before the kernel)."""
     model = ocp.model
-    lin = LINEARIZATIONS["coupled_torque"](model, x, u, index=data.index)
+    if ocp.linearization == "coupled_torque":
+        lin = LINEARIZATIONS["coupled_torque"](model, x, u, index=data.index)
+    else:
+        lin = LINEARIZATIONS[ocp.linearization](model, x, u)
     c = lin.c
     if d is not None:
         c = c + data.index.gather_state(model.joint_force_input(x) @ d)
@@ -64,8 +68,8 @@ def _close(actual, expected):
     np.testing.assert_allclose(actual, expected, rtol=0, atol=RTOL * scale)
 
 
-def _check(model, rng, discretization, disturbance=False, draws=3):
-    ocp = OCP.create(model, linearization="coupled_torque", dt=DT, horizon=4, segments=2,
+def _check(model, rng, discretization, disturbance=False, draws=3, linearization="coupled_torque"):
+    ocp = OCP.create(model, linearization=linearization, dt=DT, horizon=4, segments=2,
                      discretization=discretization)
     data = ocp.create_data()
     for _ in range(draws):
@@ -79,7 +83,7 @@ def _check(model, rng, discretization, disturbance=False, draws=3):
         # what the estimator reads: the step model and the factorization at x
         x_s, lin_s, Ad_s, Bd_s, cd_s = data.step_model
         assert np.array_equal(x_s, x) and isinstance(lin_s, type(lin)) and lin_s.index is data.index
-        assert lin_s.method == "coupled_torque" and (lin_s.nx, lin_s.nu) == (model.nx, model.nu)
+        assert lin_s.method == linearization and (lin_s.nx, lin_s.nu) == (model.nx, model.nu)
         np.testing.assert_array_equal(lin_s.A, lin.A)
         np.testing.assert_array_equal(lin_s.B, lin.B)
         _close(lin_s.c, lin.c)
@@ -91,9 +95,10 @@ def _check(model, rng, discretization, disturbance=False, draws=3):
             np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
 @pytest.mark.parametrize("discretization", sorted(METHODS))
-def test_kernel_matches_the_numpy_path_on_every_model(any_model, discretization, rng):
-    _check(any_model, rng, discretization)
+def test_kernel_matches_the_numpy_path_on_every_model(any_model, discretization, linearization, rng):
+    _check(any_model, rng, discretization, linearization=linearization)
 
 
 @pytest.mark.parametrize("discretization", sorted(METHODS))
@@ -104,19 +109,21 @@ def test_kernel_matches_the_numpy_path_on_padded_blocks(discretization, rng):
     _check(model, rng, discretization)
 
 
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
 @pytest.mark.parametrize("discretization", sorted(METHODS))
 @pytest.mark.parametrize("name", ["inner_pd", "soft_arm"])
-def test_kernel_matches_the_numpy_path_under_a_disturbance(name, discretization, rng):
+def test_kernel_matches_the_numpy_path_under_a_disturbance(name, discretization, linearization, rng):
     arm = slmpc.robots.planar_chain(3)
     model = slmpc.robots.inner_pd(arm, kp=10.0, kd=2.0) if name == "inner_pd" else \
         slmpc.robots.soft_arm(arm, stiffness=8.0, gamma_plus=2e-4)
-    _check(model, rng, discretization, disturbance=True)
+    _check(model, rng, discretization, disturbance=True, linearization=linearization)
 
 
-def test_the_benchmark_arm_steps_as_before(rng):
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+def test_the_benchmark_arm_steps_as_before(linearization, rng):
     """The 7-joint chain of the step benchmark: whole step problems agree."""
     arm = slmpc.robots.planar_chain(7, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
-    _check(slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0), rng, "zoh", draws=5)
+    _check(slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0), rng, "zoh", draws=5, linearization=linearization)
 
 
 def _poisoned(where: str, bad: float):
@@ -142,26 +149,30 @@ def _poisoned(where: str, bad: float):
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
-@pytest.mark.parametrize("where,matrix", [("own", "A"), ("cross", "c"), ("B", "B")])
-def test_non_finite_linearization_raises_as_the_numpy_path(where, matrix, bad):
-    ocp = OCP.create(_poisoned(where, bad), linearization="coupled_torque", dt=DT, horizon=4, segments=2)
-    with pytest.raises(NonFiniteModelError, match=f"linearization 'coupled_torque' produced non-finite values "
+@pytest.mark.parametrize("linearization,where,matrix", [("coupled_torque", "own", "A"), ("coupled_torque", "cross", "c"),
+                                                        ("coupled_torque", "B", "B"), ("fixed_state", "cross", "A"),
+                                                        ("fixed_state", "B", "B")])
+def test_non_finite_linearization_raises_as_the_numpy_path(linearization, where, matrix, bad):
+    ocp = OCP.create(_poisoned(where, bad), linearization=linearization, dt=DT, horizon=4, segments=2)
+    with pytest.raises(NonFiniteModelError, match=f"linearization '{linearization}' produced non-finite values "
                                                   f"in {matrix}$"), np.errstate(all="ignore"):
         ocp.discrete_model(ocp.create_data(), np.array([0.1, 0.2, 0.0, 0.0]), np.zeros(2))
 
 
-def test_non_finite_discretization_raises_as_the_numpy_path():
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+def test_non_finite_discretization_raises_as_the_numpy_path(linearization):
     """Finite blocks whose exponential overflows: the discretization stage is named."""
-    ocp = OCP.create(_poisoned("own", 1e5), linearization="coupled_torque", dt=DT, horizon=4, segments=2)
+    ocp = OCP.create(_poisoned("own", 1e5), linearization=linearization, dt=DT, horizon=4, segments=2)
     with pytest.raises(NonFiniteModelError, match="discretization 'zoh' produced non-finite values in Ad$"), \
             np.errstate(all="ignore"):
         ocp.discrete_model(ocp.create_data(), np.array([0.1, 0.2, 0.0, 0.0]), np.zeros(2))
 
 
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
 @pytest.mark.parametrize("which", ["x_start", "u_start"])
-def test_non_finite_start_raises_as_the_numpy_path(which):
+def test_non_finite_start_raises_as_the_numpy_path(which, linearization):
     model = slmpc.robots.two_link()
-    ocp = OCP.create(model, linearization="coupled_torque", dt=DT, horizon=4, segments=2)
+    ocp = OCP.create(model, linearization=linearization, dt=DT, horizon=4, segments=2)
     x, u = np.array([0.1, 0.2, 0.0, 0.0]), np.zeros(2)
     (x if which == "x_start" else u)[0] = np.nan
     with pytest.raises(ParameterError, match=f"{which} must be finite"):

@@ -34,8 +34,11 @@ PADE6 = _PADE6
 
 
 @njit(cache=True)
-def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, coef13):
+def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, coef13, freeze=True):
     """Eq. (4.4)'s blocks of ``x' = A x + B u + c`` at ``(x, u)`` and their discretization.
+
+    With ``freeze=False`` each block's constant is the model's own ``c`` (no coupling
+    frozen into it): on the one-block layout, Fixed State's step model (eq. 4.2).
 
     Parameters
     ----------
@@ -118,7 +121,7 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, 
                 if s >= 0:
                     Bb[j, a, b] = B[r, s]
                     own_u += B[r, s] * u[s]
-            cb[j, a] = full - (own + own_u)
+            cb[j, a] = full - (own + own_u) if freeze else c[r]
             # what is discretized: cb + extra, made again where needed (the same sum)
             if not np.isfinite(cb[j, a] + extra[r]):
                 finite = False

@@ -477,16 +477,16 @@ class OCP:
         """The step's linearized model at ``(x, u_start)``, discretized over ``dt``;
         a joint ``disturbance`` adds the constant ``F(x) d`` to every block."""
         factorization = None
-        if self.linearization == "coupled_torque":
-            fast, factorization = self._coupled_torque_compiled(data, x, u_start, disturbance)
+        if self.linearization in ("coupled_torque", "fixed_state"):
+            fast, factorization = self._step_model_compiled(data, x, u_start, disturbance)
             if fast is not None:
                 return fast
             if factorization is None:
                 factorization = self.model.factorized(x)
+        if self.linearization == "coupled_torque":
             lin = LINEARIZATIONS["coupled_torque"](self.model, x, u_start, index=data.index,
                                                    factorization=factorization)
         elif self.linearization == "fixed_state":
-            factorization = self.model.factorized(x)
             lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
         else:
             lin = LINEARIZATIONS[self.linearization](self.model, x, u_start)
@@ -506,9 +506,10 @@ class OCP:
         return DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd),
                               lin.index, self.dt, self.discretization)
 
-    def _coupled_torque_compiled(self, data: OCPData, x, u_start, disturbance):
+    def _step_model_compiled(self, data: OCPData, x, u_start, disturbance):
         """``(DiscreteBlocks or None, factorization or None)``: :meth:`discrete_model`
-        under Coupled Torque in one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`).
+        under Coupled Torque, or Fixed State (the one-block layout, no coupling frozen),
+        in one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`).
 
         ``None`` leaves the step to the NumPy path (the reference; given the
         factorization when one was made): for anything the kernel does not take as it
@@ -534,12 +535,13 @@ class OCP:
             if not _float_vector(extra, nx):
                 return None, factorization
         idx = data.index
+        coupled = self.linearization == "coupled_torque"
         Ab, Bb, cb, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs,
-                                                             self.dt, method, PADE6, PADE13)
+                                                             self.dt, method, PADE6, PADE13, coupled)
         if status != OK:
             return None, factorization
         x_start = x.copy()
-        lin = AffineBlocks(Ab, Bb, cb, idx, nx, nu, "coupled_torque", x_start, u_start.copy())
+        lin = AffineBlocks(Ab, Bb, cb, idx, nx, nu, self.linearization, x_start, u_start.copy())
         # what the NumPy path leaves for the estimator (see there)
         data.factorization = (x, factorization)
         data.step_model = (x, lin, Ad, Bd, cd)
