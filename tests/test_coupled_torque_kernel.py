@@ -1,8 +1,9 @@
-"""The compiled Coupled-Torque and Fixed-State step models against their NumPy reference.
+"""The compiled Coupled-Torque, Fixed-State and Taylor step models against their NumPy reference.
 
 :meth:`slmpc.problem.OCP.discrete_model` makes a Coupled-Torque or Fixed-State step in
-one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`); the reference is
-:func:`slmpc.linearization.coupled_torque` (or ``fixed_state``) then
+one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`), Taylor's too from the
+model's ``taylor_terms``; the reference is :func:`slmpc.linearization.coupled_torque`
+(or ``fixed_state``, ``taylor``) then
 :data:`slmpc.discretization.DISCRETIZATIONS`.
 Both must give the same blocks to rounding, on every model's layout (padded or not),
 under both discretizations, with and without a joint disturbance, and the same typed
@@ -90,12 +91,15 @@ def _check(model, rng, discretization, disturbance=False, draws=3, linearization
         np.testing.assert_array_equal(lin_s.x_start, x)
         np.testing.assert_array_equal(lin_s.u_start, u)
         assert Ad_s is disc.Ad and Bd_s is disc.Bd and cd_s is disc.cd
+        if linearization == "taylor":  # no factorization of the model was made
+            assert data.factorization is None
+            continue
         assert np.array_equal(data.factorization[0], x)
         for got, want in zip(data.factorization[1], model.factorized(x)):
             np.testing.assert_array_equal(got, want)
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
 @pytest.mark.parametrize("discretization", sorted(METHODS))
 def test_kernel_matches_the_numpy_path_on_every_model(any_model, discretization, linearization, rng):
     _check(any_model, rng, discretization, linearization=linearization)
@@ -109,7 +113,7 @@ def test_kernel_matches_the_numpy_path_on_padded_blocks(discretization, rng):
     _check(model, rng, discretization)
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
 @pytest.mark.parametrize("discretization", sorted(METHODS))
 @pytest.mark.parametrize("name", ["inner_pd", "soft_arm"])
 def test_kernel_matches_the_numpy_path_under_a_disturbance(name, discretization, linearization, rng):
@@ -119,7 +123,7 @@ def test_kernel_matches_the_numpy_path_under_a_disturbance(name, discretization,
     _check(model, rng, discretization, disturbance=True, linearization=linearization)
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
 def test_the_benchmark_arm_steps_as_before(linearization, rng):
     """The 7-joint chain of the step benchmark: whole step problems agree."""
     arm = slmpc.robots.planar_chain(7, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
@@ -151,7 +155,7 @@ def _poisoned(where: str, bad: float):
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 @pytest.mark.parametrize("linearization,where,matrix", [("coupled_torque", "own", "A"), ("coupled_torque", "cross", "c"),
                                                         ("coupled_torque", "B", "B"), ("fixed_state", "cross", "A"),
-                                                        ("fixed_state", "B", "B")])
+                                                        ("fixed_state", "B", "B"), ("taylor", "B", "A")])
 def test_non_finite_linearization_raises_as_the_numpy_path(linearization, where, matrix, bad):
     ocp = OCP.create(_poisoned(where, bad), linearization=linearization, dt=DT, horizon=4, segments=2)
     with pytest.raises(NonFiniteModelError, match=f"linearization '{linearization}' produced non-finite values "
@@ -159,7 +163,7 @@ def test_non_finite_linearization_raises_as_the_numpy_path(linearization, where,
         ocp.discrete_model(ocp.create_data(), np.array([0.1, 0.2, 0.0, 0.0]), np.zeros(2))
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
 def test_non_finite_discretization_raises_as_the_numpy_path(linearization):
     """Finite blocks whose exponential overflows: the discretization stage is named."""
     ocp = OCP.create(_poisoned("own", 1e5), linearization=linearization, dt=DT, horizon=4, segments=2)
@@ -168,7 +172,7 @@ def test_non_finite_discretization_raises_as_the_numpy_path(linearization):
         ocp.discrete_model(ocp.create_data(), np.array([0.1, 0.2, 0.0, 0.0]), np.zeros(2))
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
 @pytest.mark.parametrize("which", ["x_start", "u_start"])
 def test_non_finite_start_raises_as_the_numpy_path(which, linearization):
     model = slmpc.robots.two_link()

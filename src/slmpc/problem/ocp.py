@@ -477,11 +477,11 @@ class OCP:
         """The step's linearized model at ``(x, u_start)``, discretized over ``dt``;
         a joint ``disturbance`` adds the constant ``F(x) d`` to every block."""
         factorization = None
-        if self.linearization in ("coupled_torque", "fixed_state"):
+        if self.linearization in ("coupled_torque", "fixed_state", "taylor"):
             fast, factorization = self._step_model_compiled(data, x, u_start, disturbance)
             if fast is not None:
                 return fast
-            if factorization is None:
+            if factorization is None and self.linearization != "taylor":
                 factorization = self.model.factorized(x)
         if self.linearization == "coupled_torque":
             lin = LINEARIZATIONS["coupled_torque"](self.model, x, u_start, index=data.index,
@@ -508,8 +508,9 @@ class OCP:
 
     def _step_model_compiled(self, data: OCPData, x, u_start, disturbance):
         """``(DiscreteBlocks or None, factorization or None)``: :meth:`discrete_model`
-        under Coupled Torque, or Fixed State (the one-block layout, no coupling frozen),
-        in one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`).
+        under Coupled Torque, or Fixed State or Taylor (the one-block layout, no coupling
+        frozen: the model's factorization, or the Jacobians and ``f - J_x x - J_u u``), in
+        one compiled call (:mod:`slmpc.problem._coupled_torque_kernel`).
 
         ``None`` leaves the step to the NumPy path (the reference; given the
         factorization when one was made): for anything the kernel does not take as it
@@ -522,16 +523,28 @@ class OCP:
         nx, nu = model.nx, model.nu
         if method is None or not _float_vector(x, nx) or not _float_vector(u_start, nu):
             return None, None
-        factorization = model.factorized(x)
-        if not (isinstance(factorization, tuple) and len(factorization) == 3):
-            return None, factorization
-        A, B, c = factorization
-        if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
-            return None, factorization
+        taylor = self.linearization == "taylor"
+        if taylor:
+            terms = model.taylor_terms(x, u_start)
+            if not (isinstance(terms, tuple) and len(terms) == 3):
+                return None, None
+            f, A, B = (np.ascontiguousarray(t) if isinstance(t, np.ndarray) else t for t in terms)
+            if not (_float_vector(f, nx) and _float_array(A, (nx, nx)) and _float_array(B, (nx, nu))):
+                return None, None
+            c = f - A @ x - B @ u_start
+            factorization = None  # the estimator's factorization is the model's, not these
+        else:
+            factorization = model.factorized(x)
+            if not (isinstance(factorization, tuple) and len(factorization) == 3):
+                return None, factorization
+            A, B, c = factorization
+            if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
+                return None, factorization
         if disturbance is None:
             extra = np.zeros(nx)
         else:
-            extra = model.joint_force_from(x, factorization) @ disturbance
+            F = model.joint_force_input(x) if factorization is None else model.joint_force_from(x, factorization)
+            extra = F @ disturbance
             if not _float_vector(extra, nx):
                 return None, factorization
         idx = data.index
@@ -543,7 +556,7 @@ class OCP:
         x_start = x.copy()
         lin = AffineBlocks(Ab, Bb, cb, idx, nx, nu, self.linearization, x_start, u_start.copy())
         # what the NumPy path leaves for the estimator (see there)
-        data.factorization = (x, factorization)
+        data.factorization = None if factorization is None else (x, factorization)
         data.step_model = (x, lin, Ad, Bd, cd)
         return DiscreteBlocks(Ad, Bd, cd, idx, self.dt, self.discretization), factorization
 
