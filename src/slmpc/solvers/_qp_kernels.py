@@ -301,10 +301,22 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
 
 
 @njit(cache=True)
-def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj):
+def _backward_workspace(segments, ns, nb):
+    """The buffers of :func:`_condense_backward`, made once per call of a batched kernel
+    and shared by its blocks (a block's call would otherwise allocate sixteen arrays)."""
+    S, m = segments, ns + nb
+    return (np.empty((S, m, m)), np.empty((S, m)), np.empty(m), np.empty((S + 1, ns)), np.empty(ns), np.empty(ns),
+            np.empty((ns, ns)), np.empty((ns, m)), np.empty((nb, m)), np.empty((S, nb, ns)),
+            np.empty((max(S - 1, 1), ns, nb)), np.empty((nb, ns)), np.empty((nb, ns)), np.empty((nb, nb)),
+            np.empty((ns, ns)), np.empty((ns, ns)))
+
+
+@njit(cache=True)
+def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw, Mj):
     """:func:`_condense_one` by a backward recursion: the same ``Pj``, ``qj``, ``Mj`` and
-    constant (its arguments, less the forward sensitivities' buffers), in fewer
-    operations for blocks of many states.
+    constant (its arguments, less the forward sensitivities' buffers, and its own
+    buffers ``bw`` from :func:`_backward_workspace`), in fewer operations for blocks of
+    many states.
 
     On the segments (``y_s = [x_s; u_s]``, ``x_{s+1} = Phi_x x_s + Gamma u_s + d``, the
     stage cost ``y' M_s y + 2 y' l_s`` as in :func:`_condense_one`), the cost-to-go
@@ -329,10 +341,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
     sens = Mj.shape[0] > 0
     _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
     # forward: the free response f_s, each segment's cost M_s (My) and M_s t_s + l_s (Mt)
-    My = np.empty((S, m, m))
-    Mt = np.empty((S, m))
-    lin = np.empty(m)
-    f = np.empty((S + 1, ns))
+    My, Mt, lin, f, rho, rho_n, V, VPhi, KG, K, Wk, Y, Yn, Hij, Psi, Psn = bw
     for a in range(ns):
         f[0, a] = x0[a]
     const = 0.0
@@ -381,8 +390,6 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
                 acc += PhiL[a, b] * f[s, b]
             f[s + 1, a] = acc
     kx = H if moving_x else 0
-    rho = np.empty(ns)
-    rho_n = np.empty(ns)
     for a in range(ns):
         e[a] = f[S, a] - x_ref[kx, a]
     for a in range(ns):
@@ -392,11 +399,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
         rho[a] = acc
         const += e[a] * acc
     # backward: V, K_s, the diagonal blocks and the gradient (loops in axpy order)
-    V = np.empty((ns, ns))
-    V[:, :] = Q_f
-    VPhi = np.empty((ns, m))  # V [Phi_x, Gamma]
-    KG = np.empty((nb, m))  # Gamma' V [Phi_x, Gamma] + M_u.: [K_s, the diagonal block]
-    K = np.empty((S, nb, ns))
+    V[:, :] = Q_f  # VPhi = V [Phi_x, Gamma]; KG = Gamma' VPhi + M_u.: [K_s, the diagonal block]
     for s in range(S - 1, -1, -1):
         L = first[s + 1] - first[s]
         PhiL = Phi[L]
@@ -453,7 +456,6 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
         uniform = uniform and first[j + 1] - first[j] == first[1] - first[0]
     if uniform:  # one segment length: the block (i, j) = 2 K_i W_(i-j-1), W_k = Phi_x^k Gamma
         PhiL = Phi[first[1] - first[0]]
-        Wk = np.empty((max(S - 1, 1), ns, nb))
         for a in range(ns):
             for b in range(nb):
                 Wk[0, a, b] = PhiL[a, ns + b]
@@ -480,9 +482,6 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
         S_rows = S
     # below the diagonal, row by row: Y = K_i Phi_x^(i-j-1) carried back over the
     # segments, the block (i, j) = 2 Y Gamma_j
-    Y = np.empty((nb, ns))
-    Yn = np.empty((nb, ns))
-    Hij = np.empty((nb, nb))
     for i in range(1, S_rows):
         for a in range(nb):
             for b in range(ns):
@@ -510,8 +509,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, Mj
                                 Yn[a, b] += y * PhiL[k, b]
                 Y[:, :] = Yn
     if sens:  # dq_s/dx0 = 2 K_s Psi_s, Psi_0 = I, Psi_{s+1} = Phi_x Psi_s
-        Psi = np.zeros((ns, ns))
-        Psn = np.empty((ns, ns))
+        Psi[:, :] = 0.0
         for a in range(ns):
             Psi[a, a] = 1.0
         for s in range(S):
@@ -767,13 +765,14 @@ def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensit
     G, Gn, WG = np.empty((ns, n)), np.empty((ns, n)), np.empty((ns, n))
     f, xn, xf, Wf = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
     ws = _segment_workspace(seg, segments, ns, nb)
+    bw = _backward_workspace(segments, ns, nb)
     for j in range(J):
         if forward:
             const[j] = _condense_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
                                      P[j], q[j], G, Gn, WG, f, xn, xf, Wf, ws, M[j])
         else:
             const[j] = _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                          P[j], q[j], ws, M[j])
+                                          P[j], q[j], ws, bw, M[j])
     return P, q, const, M
 
 
@@ -926,6 +925,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     Pj, qj = np.empty((n, n)), np.empty(n)
     lo, hi = np.empty(n), np.empty(n)
     ws = _segment_workspace(seg, segments, ns, nb)
+    bw = _backward_workspace(segments, ns, nb)
     no_sensitivity = np.zeros((0, ns))
     g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     L = np.empty((n, n))
@@ -942,7 +942,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     for j in range(J):
         Pj[:, :] = 0.0
         qj[:] = 0.0
-        _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, Pj, qj, ws,
+        _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, Pj, qj, ws, bw,
                            no_sensitivity)
         finite = True
         for i in range(n):
