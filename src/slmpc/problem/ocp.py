@@ -458,19 +458,42 @@ class OCP:
         """The step on the full Fixed-State model (one block), from the factorization the
         Coupled-Torque transcription just made."""
         _, factorization = data.factorization
-        lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
-        c = lin.c
-        if disturbance is not None:
-            c = c + (self.model.joint_force_from(x, factorization) @ disturbance)[None]
-        Ad, Bd, cd = DISCRETIZATIONS[self.discretization](lin.A, lin.B, c, self.dt)
-        require_finite("the coupled model of iterated Coupled Torque", Ad=Ad, Bd=Bd, cd=cd)
-        full = full_block(self.model.nx, self.model.nu)
-        disc = DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd), full,
-                              self.dt, self.discretization)
+        full = data.coupled_index
+        if full is None:
+            full = data.coupled_index = full_block(self.model.nx, self.model.nu)
+        disc = self._coupled_compiled(full, x, u_start, disturbance, factorization)
+        if disc is None:  # the NumPy path: what the kernel declines, and the errors it names
+            lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
+            c = lin.c
+            if disturbance is not None:
+                c = c + (self.model.joint_force_from(x, factorization) @ disturbance)[None]
+            Ad, Bd, cd = DISCRETIZATIONS[self.discretization](lin.A, lin.B, c, self.dt)
+            require_finite("the coupled model of iterated Coupled Torque", Ad=Ad, Bd=Bd, cd=cd)
+            disc = DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd), full,
+                                  self.dt, self.discretization)
         Q_f = self.Q_f if Q_f is None else Q_f
         return LinearProblem(disc, x[None], np.asarray(x_goal, dtype=float)[None], u_goal[None], self.Q[None],
                              self.R[None], Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
                              self.segments, self.model.nx, self.model.nu, u_start, None, 0, *_one_block(path))
+
+    def _coupled_compiled(self, full, x, u_start, disturbance, factorization) -> DiscreteBlocks | None:
+        """Iterated Coupled Torque's coupled model (Fixed State's, one block) in one call of
+        the step kernel, or ``None`` for the NumPy path (input it does not take as it
+        comes, a non-finite value)."""
+        method = METHODS.get(self.discretization)
+        nx, nu = self.model.nx, self.model.nu
+        if method is None or not _float_vector(x, nx) or not _float_vector(u_start, nu) or \
+                not (isinstance(factorization, tuple) and len(factorization) == 3):
+            return None
+        A, B, c = factorization
+        if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
+            return None
+        extra = np.zeros(nx) if disturbance is None else self.model.joint_force_from(x, factorization) @ disturbance
+        if not _float_vector(extra, nx):
+            return None
+        *_, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, full.states, full.inputs, self.dt,
+                                                     method, PADE6, PADE13, False)
+        return DiscreteBlocks(Ad, Bd, cd, full, self.dt, self.discretization) if status == OK else None
 
     def discrete_model(self, data: OCPData, x: np.ndarray, u_start: np.ndarray,
                        disturbance: np.ndarray | None = None) -> DiscreteBlocks:
@@ -599,7 +622,10 @@ class OCPData:
     sensitivity : tuple or None
         ``(goal key, (u_0, S) or None)``: the goal's equilibrium input and its
         sensitivity to a joint disturbance (:meth:`Model.equilibrium_sensitivity
-        <slmpc.models.base.Model.equilibrium_sensitivity>`), for offset-free targets.
+        <slmpc.models.base.Model.equilibrium_sensitivity>`), and the bounds the target
+        is clipped to, for offset-free targets.
+    coupled_index : BlockIndex or None
+        The one-block layout of iterated Coupled Torque's coupled model (made on first use).
     state_limits, full_limits : StateLimits or None
         The joint limits in the block layout, and on the full state (one block: the
         nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
@@ -619,6 +645,7 @@ class OCPData:
     reference_cache: tuple | None = None
     terminal_cache: tuple | None = None
     sensitivity: tuple | None = None
+    coupled_index: BlockIndex | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
 

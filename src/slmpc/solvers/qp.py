@@ -563,7 +563,12 @@ class QPSolver(Solver):
                 start, started = shifted, "warm"
         run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
         U = np.clip(run.z.reshape(S, nu), full.lo[0], full.hi[0])
-        cost, x_pred = full.predict(U[None])
+        if self._use_jit() and full.state_limits is None:  # compiled: the NumPy rollout costs more than the rest
+            costs, X = _kernels().rollout_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
+                                                 full.Q_f, seg, U[None])
+            cost, x_pred = float(costs.sum()), full.index.scatter_state(X, full.nx)
+        else:
+            cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
                                            "frozen_block_cost": frozen.cost, "start": started})
         return SolveResult(u=U, cost=cost, status=frozen.status,
