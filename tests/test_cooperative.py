@@ -48,6 +48,35 @@ def test_cost_never_increases_and_approaches_the_centralized_optimum(seed):
     assert all(alpha >= 0 for alpha in run.steps)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_iterations_equal_the_numpy_iterations(seed):
+    """The compiled loop (the solver's) against :func:`cooperate` with the same batched
+    box QP: the same plans, costs and steps, iteration by iteration; padded joints too."""
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.cooperative import _STALL
+
+    rng = np.random.default_rng(10 + seed)
+    P, q, lo, hi, var, mask = _random_coupled(rng, joints=3 + seed % 2, segments=2 + seed)
+    if seed == 3:  # a padded layout: one joint owns two inputs, the others one
+        index = partition_blocks((JointBlock("a", (0,), (0, 1)), JointBlock("b", (1,), (2,)),
+                                  JointBlock("c", (2,), (3,))))
+        var, mask = block_variables(index, 5, 4)
+    z0 = rng.uniform(-1, 1, q.size)
+    eps = (1e-12, 1e-13, 500)
+
+    def box(Pb, qb, lob, hib, zb):
+        return kernels.box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps)[0]
+
+    for iterations in (1, 3, 40):
+        ref = cooperate(P, q, 0.5, lo, hi, z0, var, mask, iterations, box)
+        z, costs, steps, done, status = kernels.cooperate_blocks(P, q, 0.5, lo, hi, z0, var, mask, iterations,
+                                                                 _STALL, *eps)
+        assert done == ref.iterations and status == 0
+        np.testing.assert_allclose(z, ref.z, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(costs[: done + 1], ref.costs, rtol=1e-11)
+        np.testing.assert_allclose(steps[:done], ref.steps, rtol=1e-9, atol=1e-12)
+
+
 def _chain_problem(iterations):
     n = 5
     arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)

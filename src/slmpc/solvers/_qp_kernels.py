@@ -1001,3 +1001,116 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
                 largest_residual = residual[j]
     return (Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded, worst,
             most_iterations, largest_residual)
+
+
+# ----------------------------------------------------------------------------------------
+# iterated Coupled Torque
+@njit(cache=True)
+def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_abs, eps_rel, max_iter):
+    """:func:`slmpc.solvers.cooperative.cooperate` compiled, each joint's best response
+    by :func:`_box_qp_one`: the same iterations (the NumPy form is the tests' oracle).
+
+    Parameters
+    ----------
+    P : (n, n) array; q : (n,) array; const : float
+    lo, hi, z0 : (n,) arrays
+    var : (J, m) int array; mask : (J, m) bool array
+        Each joint's variables in the plan (``cooperative.block_variables``).
+    iterations : int
+    stall : float
+        ``cooperative._STALL``.
+    eps_abs, eps_rel, max_iter
+        The joints' box QPs' tolerances and iteration limit.
+
+    Returns
+    -------
+    z : (n,) array
+    costs : (iterations + 1,) array; steps : (iterations,) array
+        Only the first ``done + 1`` and ``done`` entries are set.
+    done : int
+    status : int
+        The worst of the joints' box-QP codes (0: every best response solved).
+    """
+    n = q.shape[0]
+    J, m = var.shape
+    z = np.empty(n)
+    for i in range(n):
+        z[i] = min(max(z0[i], lo[i]), hi[i])
+    Pb = np.zeros((J, m, m))
+    lob, hib = np.zeros((J, m)), np.zeros((J, m))
+    for j in range(J):
+        for a in range(m):
+            if mask[j, a]:
+                lob[j, a], hib[j, a] = lo[var[j, a]], hi[var[j, a]]
+                for b in range(m):
+                    if mask[j, b]:
+                        Pb[j, a, b] = P[var[j, a], var[j, b]]
+            else:
+                Pb[j, a, a] = 1.0  # padding: a unit-Hessian variable held at zero by its bounds
+    costs, steps = np.zeros(iterations + 1), np.zeros(max(iterations, 1))
+    g = np.empty(n)
+    Pz = np.empty(n)
+    d = np.empty(n)
+    zb, qb, best = np.empty(m), np.empty(m), np.empty(m)
+    gw, dw, ztw, yw = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    Lw = np.empty((m, m))
+    free = np.empty(m, dtype=np.int64)
+
+    def quad(v, Pv):
+        acc = const
+        for i in range(n):
+            acc += 0.5 * v[i] * Pv[i] + q[i] * v[i]
+        return acc
+
+    for i in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += P[i, k] * z[k]
+        Pz[i] = acc
+    costs[0] = quad(z, Pz)
+    done, status = 0, 0
+    for _ in range(iterations):
+        for i in range(n):
+            g[i] = Pz[i] + q[i]
+            d[i] = 0.0
+        for j in range(J):
+            for a in range(m):
+                zb[a] = z[var[j, a]] if mask[j, a] else 0.0
+            for a in range(m):  # joint j's own cost, the others held: (g_j - P_jj z_j)' v
+                acc = g[var[j, a]] if mask[j, a] else 0.0
+                for b in range(m):
+                    acc -= Pb[j, a, b] * zb[b]
+                qb[a] = acc
+            for a in range(m):
+                best[a] = min(max(zb[a], lob[j, a]), hib[j, a])
+            code = _box_qp_one(Pb[j], qb, lob[j], hib[j], best, eps_abs, eps_rel, max_iter, gw, dw, ztw, Lw, yw,
+                               free)[1]
+            status = max(status, code)
+            for a in range(m):
+                if mask[j, a]:
+                    d[var[j, a]] += best[a] - zb[a]
+        curvature, slope = 0.0, 0.0
+        for i in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += P[i, k] * d[k]
+            curvature += d[i] * acc
+            slope += g[i] * d[i]
+        if curvature <= 0.0 or slope >= 0.0:
+            break
+        alpha = min(1.0, -slope / curvature)
+        if alpha < stall:
+            break
+        for i in range(n):
+            z[i] = min(max(z[i] + alpha * d[i], lo[i]), hi[i])
+        for i in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += P[i, k] * z[k]
+            Pz[i] = acc
+        steps[done] = alpha
+        done += 1
+        costs[done] = quad(z, Pz)
+        if costs[done - 1] - costs[done] <= stall * max(1.0, abs(costs[done - 1])):
+            break
+    return z, costs, steps, done, status

@@ -561,7 +561,15 @@ class QPSolver(Solver):
                               .reshape(-1), lo, hi)
             if np.all(np.isfinite(shifted)) and not (_quadratic(P[0], q[0], start) <= _quadratic(P[0], q[0], shifted)):
                 start, started = shifted, "warm"
-        run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
+        if self._use_jit():
+            from .cooperative import _STALL, CooperativeResult
+
+            z, costs, steps, done, _ = _kernels().cooperate_blocks(P[0], q[0], float(const[0]), lo, hi, start, var,
+                                                                   mask, problem.iterations, _STALL, *eps,
+                                                                   self.max_iter)
+            run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
+        else:
+            run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
         U = np.clip(run.z.reshape(S, nu), full.lo[0], full.hi[0])
         if self._use_jit() and full.state_limits is None:  # compiled: the NumPy rollout costs more than the rest
             costs, X = _kernels().rollout_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
