@@ -34,44 +34,64 @@ KP, KD = 20.0, 5.0
 #: steps left out of the statistics (compilation, OSQP set-up, first warm starts)
 WARMUP = 20
 LINEARIZATIONS = ("coupled_torque", "fixed_state", "taylor")
+#: the controllers measured: name -> (linearization, extra MPC options); the plain names
+#: are the linearizations, ``iterated_ct_k3`` is Coupled Torque with three cooperative
+#: iterations, a ``+split`` suffix runs the real-time-iteration split (``MPC.prepare``
+#: after each command, ``MPC.feedback`` at the next measurement: its time is the
+#: step's latency)
+VARIANTS = {"coupled_torque": ("coupled_torque", {}), "fixed_state": ("fixed_state", {}),
+            "taylor": ("taylor", {}), "iterated_ct_k3": ("coupled_torque", {"coupling_iterations": 3})}
 DEFAULT_OUTPUT = Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "step.json"
 
 
-def measure(linearization: str, steps: int) -> dict:
+def measure(variant: str, steps: int) -> dict:
     """Run the closed loop for ``steps`` steps; per-step times in milliseconds.
+
+    ``variant``: a key of :data:`VARIANTS`, optionally with ``+split``.
 
     Returns
     -------
     dict
         ``step``, ``transcribe``, ``solve``: lists of per-step milliseconds (warm-up
-        steps dropped); ``final_error``: the largest joint error at the end [rad];
-        ``statuses``: how many steps ended with each status.
+        steps dropped; under the split, ``step`` is the feedback and ``prepare`` the
+        preparation after it); ``final_error``: the largest joint error at the end
+        [rad]; ``statuses``: how many steps ended with each status.
     """
     import numpy as np
 
     import slmpc
     from slmpc.simulation import Plant
 
+    name, _, mode = variant.partition("+")
+    linearization, options = VARIANTS[name]
+    split = mode == "split"
     arm = slmpc.robots.planar_chain(N_LINKS, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
     model = slmpc.robots.inner_pd(arm, kp=KP, kd=KD)
     ctrl = slmpc.MPC(model, linearization=linearization, solver="qp", dt=DT, horizon=HORIZON, segments=SEGMENTS,
-                     Q=[100.0] * N_LINKS + [1.0] * N_LINKS, R=0.01)
+                     Q=[100.0] * N_LINKS + [1.0] * N_LINKS, R=0.01, **options, **({"split": True} if split else {}))
     x = np.concatenate([np.full(N_LINKS, -0.3), np.zeros(N_LINKS)])
     goal = np.concatenate([np.full(N_LINKS, 0.2), np.zeros(N_LINKS)])
     plant = Plant(model, x)
-    wall, statuses = [], {}
+    wall, prepare, statuses = [], [], {}
     for _ in range(steps):
         t0 = time.perf_counter()
-        u = ctrl.step(x, goal)
+        u = ctrl.feedback(x, goal) if split else ctrl.step(x, goal)
         wall.append(time.perf_counter() - t0)
         status = str(ctrl.records[-1].status)
         statuses[status] = statuses.get(status, 0) + 1
+        if split:
+            t0 = time.perf_counter()
+            ctrl.prepare(goal)
+            prepare.append(time.perf_counter() - t0)
         x = plant.step(u, DT)
     recs = ctrl.records[WARMUP:]
     ms = lambda values: [1e3 * v for v in values]  # noqa: E731
-    return {"step": ms(wall[WARMUP:]), "transcribe": ms(r.linearize_time for r in recs),
-            "solve": ms(r.solve_time for r in recs), "final_error": float(np.abs(x[:N_LINKS] - goal[:N_LINKS]).max()),
-            "statuses": statuses}
+    out = {"step": ms(wall[WARMUP:]), "transcribe": ms(r.linearize_time for r in recs),
+           "solve": ms(r.solve_time for r in recs), "final_error": float(np.abs(x[:N_LINKS] - goal[:N_LINKS]).max()),
+           "statuses": statuses}
+    if split:
+        out["prepare"] = ms(prepare[WARMUP:])
+    return out
 
 
 def _worker_main(argv) -> None:
@@ -114,8 +134,9 @@ def run(steps: int = 300, rounds: int = 3, linearizations=LINEARIZATIONS, baseli
         for lin in linearizations:
             for version, src in versions.items():
                 res = _run_worker(src, lin, steps)
-                for key in ("step", "transcribe", "solve"):
-                    raw[version][lin][key].extend(res[key])
+                for key in res:
+                    if key in ("step", "transcribe", "solve", "prepare"):
+                        raw[version][lin].setdefault(key, []).extend(res[key])
                 extra[version][lin] = {"final_error": res["final_error"], "statuses": res["statuses"]}
                 if progress is not None:
                     progress.advance()
@@ -132,9 +153,12 @@ def run(steps: int = 300, rounds: int = 3, linearizations=LINEARIZATIONS, baseli
            "results": results}
     if baseline_src is not None:
         out["baseline_src"] = str(baseline_src)
-        out["ratios"] = {lin: {k: results["baseline"][lin][k]["median"] / results["this"][lin][k]["median"]
-                               for k in ("step", "transcribe", "solve", "outside_solve")}
-                         for lin in linearizations}
+        def ratio(lin, key):  # None where this version spends no time there (the split's transcription)
+            mine = results["this"][lin].get(key, {}).get("median", 0.0)
+            return results["baseline"][lin][key]["median"] / mine if mine > 0 else None
+
+        out["ratios"] = {lin: {k: ratio(lin, k) for k in ("step", "transcribe", "solve", "outside_solve", "prepare")
+                               if k in results["this"][lin]} for lin in linearizations}
     return out
 
 
@@ -145,12 +169,12 @@ def rows(result: dict) -> list[list[str]]:
         for lin, r in per_lin.items():
             cell = lambda k: f"{r[k]['median']:.3f} / {r[k]['p99']:.3f}"  # noqa: E731
             table.append([version, lin, cell("step"), cell("transcribe"), cell("solve"), cell("outside_solve"),
-                          f"{r['final_error']:.2g}"])
+                          cell("prepare") if "prepare" in r else "-", f"{r['final_error']:.2g}"])
     return table
 
 
 COLUMNS = ("version", "linearization", "step [ms] med / p99", "transcribe", "solve", "step - solve",
-           "final error [rad]")
+           "prepare (split)", "final error [rad]")
 
 
 def main(argv=None) -> dict:
@@ -162,8 +186,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=300, help="closed-loop steps per run (default 300)")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
     parser.add_argument("--baseline-src", default=None, help="another checkout's src/ to measure beside this one")
-    parser.add_argument("--linearization", action="append", choices=LINEARIZATIONS,
-                        help="only these (repeatable; default all)")
+    choices = (*VARIANTS, *(f"{v}+split" for v in VARIANTS))
+    parser.add_argument("--linearization", action="append", choices=choices, metavar="VARIANT",
+                        help=f"only these (repeatable; default the three linearizations): {', '.join(choices)}")
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help="JSON results file")
     args = parser.parse_args(argv)
     if args.steps <= WARMUP:
@@ -181,8 +206,9 @@ def main(argv=None) -> dict:
     print_table(console, "Whole control step vs solve (7-joint chain, inner PD, QP)", COLUMNS, rows(result),
                 left=(0, 1))
     for lin, ratio in result.get("ratios", {}).items():
-        console.print(f"{lin}: baseline / this = step {ratio['step']:.2f}x, transcribe {ratio['transcribe']:.2f}x, "
-                      f"solve {ratio['solve']:.2f}x, step - solve {ratio['outside_solve']:.2f}x")
+        parts = ", ".join(f"{k.replace('outside_solve', 'step - solve')} {v:.2f}x" for k, v in ratio.items()
+                          if v is not None)
+        console.print(f"{lin}: baseline / this = {parts}")
     console.print(f"wrote {args.output}")
     return result
 
