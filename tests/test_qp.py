@@ -139,6 +139,41 @@ def test_compiled_condensing_equals_matrix_power_condensing(ns, nb, H, S):
     np.testing.assert_allclose(M, M_f, rtol=1e-12, atol=1e-12 * np.abs(M_f).max())
 
 
+@pytest.mark.skipif(numba_missing, reason="numba not installed")
+def test_prefactored_box_qp_equals_the_box_qp():
+    """The split's feedback solver (the Hessian factorized ahead, the unconstrained
+    minimizer taken where it is inside the bounds) against the batched box QP: blocks
+    with the minimizer inside, outside, on padding held at zero, and one whose Hessian
+    is refused by the factorization (``ok`` False: the box QP's own path)."""
+    from slmpc.solvers import _qp_kernels as kernels
+
+    rng = np.random.default_rng(12)
+    J, n = 5, 8
+    M = rng.standard_normal((J, n, n))
+    P = M @ M.transpose(0, 2, 1) + 0.5 * np.eye(n)
+    q = rng.standard_normal((J, n))
+    lo, hi = np.full((J, n), -1.0), np.full((J, n), 1.0)
+    q[0] *= 1e-3  # its minimizer well inside
+    q[1] *= 50.0  # several bounds active
+    lo[2, -1] = hi[2, -1] = 0.0  # padding
+    P[2, -1, :] = P[2, :, -1] = 0.0
+    P[2, -1, -1] = 1.0
+    q[2, -1] = 0.0
+    q[2] *= 1e-3
+    z0 = np.zeros((J, n))
+    L, ok = kernels.cholesky_blocks(P)
+    np.testing.assert_allclose(L @ L.transpose(0, 2, 1), P, atol=1e-12)
+    ok[4] = False
+    got = kernels.box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, 1e-12, 1e-13, 500)
+    ref = kernels.box_qp_blocks(P, q, lo, hi, z0, 1e-12, 1e-13, 500)
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-9)
+    assert np.all(got[2] == 0) and got[1][0] == 1 and got[1][2] == 1 and got[1][1] >= 1
+    assert np.all(np.abs(ref[0][0]) < 1.0) and np.any(np.abs(ref[0][1]) == 1.0)  # inside; bounds active
+    np.testing.assert_allclose(got[3], 0.0, atol=1e-8)
+    _, bad = kernels.cholesky_blocks(-P[:1])
+    assert not bad[0]
+
+
 # ----------------------------------------------------------------------------------------
 # optimality
 @pytest.mark.parametrize("variant", sorted(SOLVER_VARIANTS))

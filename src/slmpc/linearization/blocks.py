@@ -63,10 +63,22 @@ class BlockIndex:
 
     def scatter_state(self, xb: np.ndarray, nx: int) -> np.ndarray:
         """``(..., J, ns)`` -> ``(..., nx)``."""
-        return _scatter(xb, self.states, nx)
+        return self._scatter_vector(xb, "x", nx)
 
     def scatter_input(self, ub: np.ndarray, nu: int) -> np.ndarray:
-        return _scatter(ub, self.inputs, nu)
+        return self._scatter_vector(ub, "u", nu)
+
+    def _scatter_vector(self, vb, kind: str, n: int) -> np.ndarray:
+        key = ("scatter", kind, n)
+        order = self._gathers.get(key)
+        if order is None:  # the one-block layout in order (Fixed State, Taylor): a reshape
+            idx = self.states if kind == "x" else self.inputs
+            order = self._gathers[key] = (idx.shape[0] == 1 and idx.shape[1] == n
+                                          and bool(np.array_equal(idx[0], np.arange(n))))
+        if order:
+            vb = np.asarray(vb, dtype=float)
+            return vb.reshape(vb.shape[:-2] + (n,)).copy()
+        return _scatter(vb, self.states if kind == "x" else self.inputs, n)
 
     def gather_matrix(self, M: np.ndarray, rows: str, cols: str) -> np.ndarray:
         """Per-block sub-matrices ``M[rows_j][:, cols_j]``, ``(J, r, c)``, zero-padded.

@@ -1114,3 +1114,99 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
         if costs[done - 1] - costs[done] <= stall * max(1.0, abs(costs[done - 1])):
             break
     return z, costs, steps, done, status
+
+
+# ----------------------------------------------------------------------------------------
+# the real-time-iteration split: the Hessian factorized at the preparation
+@njit(cache=True)
+def cholesky_blocks(P):
+    """Lower Cholesky factors ``L (J, n, n)`` of every block's Hessian and ``ok (J,)``
+    (False where one is not positive definite to working precision; its ``L`` unset)."""
+    J, n = P.shape[0], P.shape[1]
+    L = np.zeros((J, n, n))
+    ok = np.ones(J, dtype=np.bool_)
+    for j in range(J):
+        for a in range(n):
+            for b in range(a + 1):
+                acc = P[j, a, b]
+                for col in range(b):
+                    acc -= L[j, a, col] * L[j, b, col]
+                if a == b:
+                    if not acc > 0.0:
+                        ok[j] = False
+                        break
+                    L[j, a, a] = np.sqrt(acc)
+                else:
+                    L[j, a, b] = acc / L[j, b, b]
+            if not ok[j]:
+                break
+    return L, ok
+
+
+@njit(cache=True)
+def box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, eps_abs, eps_rel, max_iter):
+    """:func:`box_qp_blocks` with the Hessians' factors made ahead: a block whose
+    unconstrained minimizer ``-P^-1 q`` (two triangular solves with ``L``) lies inside
+    its bounds takes it, the box QP's optimum then; the others (and blocks with
+    ``ok`` False) run the projected Newton / active-set method from ``z0``. Same
+    returns (an unconstrained block counts one iteration)."""
+    J, n = q.shape
+    z = z0.copy()
+    iterations = np.zeros(J, dtype=np.int64)
+    status = np.zeros(J, dtype=np.int64)
+    residual = np.zeros(J)
+    g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    Lw = np.empty((n, n))
+    free = np.empty(n, dtype=np.int64)
+    for j in range(J):
+        inside = ok[j]
+        if inside:
+            for a in range(n):
+                acc = -q[j, a]
+                for col in range(a):
+                    acc -= L[j, a, col] * y[col]
+                y[a] = acc / L[j, a, a]
+            for a in range(n - 1, -1, -1):
+                acc = y[a]
+                for col in range(a + 1, n):
+                    acc -= L[j, col, a] * y[col]
+                y[a] = acc / L[j, a, a]
+            for a in range(n):
+                # strictly inside, or on a bound it equals (padding: lo = hi = 0)
+                if not ((lo[j, a] < y[a] < hi[j, a]) or (lo[j, a] == hi[j, a] == y[a])):
+                    inside = False
+        if inside:
+            for a in range(n):
+                z[j, a] = y[a]
+            iterations[j] = 1
+            residual[j] = _gradient_and_residual(P[j], q[j], lo[j], hi[j], z[j], g)[0]
+        else:
+            iterations[j], status[j], residual[j] = _box_qp_one(P[j], q[j], lo[j], hi[j], z[j], eps_abs, eps_rel,
+                                                                max_iter, g, d, zt, Lw, y, free)
+    return z, iterations, status, residual
+
+
+@njit(cache=True)
+def feedback_blocks(P, L, ok, q_hat, M, x0, x_hat, lo, hi, z0, Ad, Bd, cd, x_ref, u_ref, Q, R, Q_f, seg,
+                    eps_abs, eps_rel, max_iter):
+    """The split's feedback in one call: the gradient moved to the measured start
+    (``q = q_hat + M (x0 - x_hat)``), :func:`box_qp_blocks_prefactored`, and the plan's
+    rollout (:func:`rollout_blocks`). Returns ``(z, iterations, status, residual, costs,
+    X)`` with ``X (H + 1, J, ns)``."""
+    J, n = q_hat.shape
+    ns = x0.shape[1]
+    q = np.empty((J, n))
+    for j in range(J):
+        for a in range(n):
+            acc = q_hat[j, a]
+            for b in range(ns):
+                acc += M[j, a, b] * (x0[j, b] - x_hat[j, b])
+            q[j, a] = acc
+    z, iterations, status, residual = box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, eps_abs, eps_rel, max_iter)
+    nb = Bd.shape[2]
+    S = n // nb
+    for j in range(J):
+        for a in range(n):
+            z[j, a] = min(max(z[j, a], lo[j, a]), hi[j, a])
+    costs, X = rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, z.reshape(J, S, nb))
+    return z, iterations, status, residual, costs, X

@@ -827,25 +827,27 @@ class PreparedQP:
         self.lo, self.hi = np.tile(problem.lo, (1, S)), np.tile(problem.hi, (1, S))
         z0 = solver._start_point(problem, warm)[0]
         self.z0 = np.clip(z0, self.lo, self.hi)
+        # the Hessian does not depend on the measurement: factorized now, the feedback of
+        # a block whose unconstrained minimizer is inside its bounds is two triangular solves
+        self.factors = _kernels().cholesky_blocks(self.P) if solver._use_jit() else None
 
     def solve(self, x: np.ndarray) -> SolveResult:
         """The step's plan for the measured state ``x`` (``(nx,)``)."""
         t0 = time.perf_counter()
         problem = self.problem
         x0 = problem.index.gather_state(x)
-        q = self.q + np.einsum("jnb,jb->jn", self.M, x0 - self.x_hat)
         eps = self.solver.tolerances("batched")
         J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
-        if self.solver._use_jit():
-            kernels = _kernels()
-            z, block_iterations, codes, residual = kernels.box_qp_blocks(self.P, q, self.lo, self.hi, self.z0,
-                                                                         *eps, self.solver.max_iter)
-            Ub = np.clip(z, self.lo, self.hi).reshape(J, S, nb)
+        if self.solver._use_jit():  # the gradient's move, the box QP and the rollout in one call
             m = problem.model
-            costs, X = kernels.rollout_blocks(m.Ad, m.Bd, m.cd, x0, problem.x_refs, problem.u_refs, problem.Q,
-                                              problem.R, problem.Q_f, self.seg, Ub)
+            z, block_iterations, codes, residual, costs, X = _kernels().feedback_blocks(
+                self.P, *self.factors, self.q, self.M, x0, self.x_hat, self.lo, self.hi, self.z0, m.Ad, m.Bd, m.cd,
+                problem.x_refs, problem.u_refs, problem.Q, problem.R, problem.Q_f, self.seg, *eps,
+                self.solver.max_iter)
+            Ub = z.reshape(J, S, nb)
             cost, x_pred = float(costs.sum()), problem.index.scatter_state(X, problem.nx)
         else:
+            q = self.q + np.einsum("jnb,jb->jn", self.M, x0 - self.x_hat)
             z, block_iterations, codes, residual = box_qp(self.P, q, self.lo, self.hi, self.z0, *eps,
                                                           self.solver.max_iter)
             Ub = np.clip(z, self.lo, self.hi).reshape(J, S, nb)
