@@ -47,7 +47,7 @@ DEFAULT_OUTPUT = Path(__file__).resolve().parents[3] / "benchmarks" / "results" 
 def measure(variant: str, steps: int) -> dict:
     """Run the closed loop for ``steps`` steps; per-step times in milliseconds.
 
-    ``variant``: a key of :data:`VARIANTS`, optionally with ``+split``.
+    ``variant``: a key of ``VARIANTS`` (this module), optionally with ``+split``.
 
     Returns
     -------

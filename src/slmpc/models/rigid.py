@@ -324,8 +324,9 @@ class PlanarChain(RigidArm):
         """``(f, df/dx, df/du)`` at ``(x, u)`` in one compiled call
         (``slmpc.models._chain_taylor``) for this class itself; subclasses with their
         own closed-form matrices (``TwoLink``, ``OneLink``), a non-finite point or a
-        mass matrix that is not positive definite take :meth:`dynamics` and
-        :meth:`jacobian` (the reference the tests compare the kernel with)."""
+        mass matrix that is not positive definite take
+        :meth:`~slmpc.models.rigid.RigidArm.dynamics` and :meth:`jacobian` (the
+        reference the tests compare the kernel with)."""
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         n = self.n
         if type(self) is PlanarChain and x.shape == (2 * n,) and u.shape == (n,):
