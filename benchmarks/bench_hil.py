@@ -11,7 +11,8 @@ Torque, GA with the step's budget 0.4 of the period) at 100 Hz; the Panda of
 ``examples/hil_panda.toml`` (Taylor, QP) at 100 Hz, and with Coupled Torque and the QP
 (``examples/panda_reach.toml``, which the one-period actuation delay of a robot keeps
 from its goal: the final error column); the two-link arm with Coupled Torque and the
-QP at 500 Hz. Recorded: missed slots (late commands and slots skipped after an
+QP at 500 Hz, sleeping to each deadline and busy-waiting its last 0.3 ms
+(``spin``). Recorded: missed slots (late commands and slots skipped after an
 overrun), p50/p99/p99.9/max of the controller's compute time and of the
 measurement-to-command latency, wake-up jitter, the final joint error, the load average
 and the CPU time the hypervisor stole from this VM during the run (``/proc/stat``).
@@ -47,12 +48,13 @@ from slmpc.reporting import console, load_average, machine_info, print_table, to
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "hil"
-#: (name, config, solver, rate [Hz], seconds, seconds with --quick)
+#: (name, config, solver, rate [Hz], seconds, seconds with --quick, spin [s])
 DEADLINE_RUNS = [
-    ("two_link GA 100 Hz", "examples/two_link.toml", None, 100.0, 60.0, 3.0),
-    ("panda Taylor-QP 100 Hz", "examples/hil_panda.toml", None, 100.0, 60.0, 3.0),
-    ("panda CT-QP 100 Hz", "examples/panda_reach.toml", "qp", 100.0, 20.0, 2.0),
-    ("two_link CT-QP 500 Hz", "examples/two_link.toml", "qp", 500.0, 20.0, 2.0),
+    ("two_link GA 100 Hz", "examples/two_link.toml", None, 100.0, 60.0, 3.0, 0.0),
+    ("panda Taylor-QP 100 Hz", "examples/hil_panda.toml", None, 100.0, 60.0, 3.0, 0.0),
+    ("panda CT-QP 100 Hz", "examples/panda_reach.toml", "qp", 100.0, 20.0, 2.0, 0.0),
+    ("two_link CT-QP 500 Hz", "examples/two_link.toml", "qp", 500.0, 20.0, 2.0, 0.0),
+    ("two_link CT-QP 500 Hz spin 0.3 ms", "examples/two_link.toml", "qp", 500.0, 20.0, 2.0, 3e-4),
 ]
 FAULT_CONFIG, FAULT_SOLVER, FAULT_RATE, FAULT_SECONDS = "examples/two_link.toml", "qp", 100.0, 6.0
 
@@ -70,9 +72,9 @@ def steal_seconds() -> float:
 def measure_deadlines(quick: bool) -> list[dict]:
     """One fault-free run per :data:`DEADLINE_RUNS` entry: its summary, plots written."""
     rows = []
-    for name, config, solver, rate, seconds, short in DEADLINE_RUNS:
+    for name, config, solver, rate, seconds, short, spin in DEADLINE_RUNS:
         load_before, steal_before = load_average(), steal_seconds()
-        result = run_hil(ROOT / config, rate=rate, duration=short if quick else seconds, solver=solver)
+        result = run_hil(ROOT / config, rate=rate, duration=short if quick else seconds, solver=solver, spin=spin)
         steal = steal_seconds() - steal_before
         folder = RESULTS / name.replace(" ", "_")
         plot_hil(result, folder)

@@ -283,6 +283,8 @@ def test_hil_argument_errors_come_before_any_process():
         run_hil(CONFIG, rate=-1)
     with pytest.raises(ParameterError, match="kill_at = 3.0 s is past the end of the run \\(2.0 s\\)"):
         run_hil(CONFIG, duration=2.0, faults=FaultPlan.create(kill_at=3.0))
+    with pytest.raises(ParameterError, match=r"spin must be >= 0 and shorter than the period \(0.01 s\), got 0.02"):
+        run_hil(CONFIG, rate=100.0, spin=0.02)
 
 
 def test_hil_garbage_and_stall_end_safe(tmp_path):
@@ -311,10 +313,23 @@ def test_cli_hil_json(tmp_path):
     from slmpc.cli import app
 
     res = CliRunner().invoke(app, ["hil", str(CONFIG), "--rate", "50", "--duration", "1", "--solver", "qp",
-                                   "--fault", "garbage", "--out", str(tmp_path), "--json"])
+                                   "--fault", "garbage", "--out", str(tmp_path), "--spin", "1e-3", "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["outcome"]["bad_applied"] == 0 and summary["deadlines"]["cycles"] > 0
     assert (tmp_path / "records.npz").exists() and (tmp_path / "deadlines.png").exists()
     res = CliRunner().invoke(app, ["hil", str(CONFIG), "--fault", "stal"])
     assert res.exit_code == 2 and "unknown fault 'stal'" in res.output
+
+
+@pytest.mark.parametrize("spin", [0.0, 5e-3])
+def test_monotonic_clock_never_wakes_before_its_deadline(spin):
+    """Sleeping, or sleeping then busy-waiting the last ``spin`` seconds: the clock
+    returns at its absolute deadline or after it, never before."""
+    from slmpc.realtime import MonotonicClock
+
+    clock = MonotonicClock(spin)
+    for wait in (0.0, 1e-3, 2e-2):
+        t = clock.now() + wait
+        clock.sleep_until(t)
+        assert clock.now() >= t

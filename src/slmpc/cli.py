@@ -178,6 +178,8 @@ def hil(config: Path = typer.Argument(..., help="TOML run configuration (its pla
         fault: str = typer.Option("none", "--fault", help="none, loss_random, loss_burst, latency, stall, kill, "
                                                           "garbage"),
         out: Path = typer.Option(Path("slmpc-hil"), "--out", help="folder for records, statistics and plots"),
+        spin: float = typer.Option(0.0, "--spin", help="seconds before each wake-up to busy-wait instead of "
+                                                       "sleeping (e.g. 3e-4 at 500 Hz; default 0)"),
         as_json: bool = typer.Option(False, "--json", help="print one JSON summary object (no status line)")):
     """Hardware in the loop: the controller at a fixed rate against a MuJoCo robot process over UDP on loopback.
 
@@ -187,7 +189,7 @@ def hil(config: Path = typer.Argument(..., help="TOML run configuration (its pla
 
     try:
         code = hil_command(config, rate=rate, duration=duration, solver=solver, fault=fault, out=out, console=console,
-                           as_json=as_json)
+                           as_json=as_json, spin=spin)
     except (SlmpcError, TimeoutError) as exc:
         _fail(str(exc))
     raise typer.Exit(code)

@@ -153,10 +153,11 @@ class HilResult:
 class _ControllerSide:
     """The loop's process: the controller built and warmed up, then run against the robot."""
 
-    def __init__(self, config: str, solver, rate: float, plan: FaultPlan, deadline: float, budget: float):
+    def __init__(self, config: str, solver, rate: float, plan: FaultPlan, deadline: float, budget: float,
+                 spin: float = 0.0):
         self.spec = load_spec(config, solver)
         self.rate, self.plan = rate, plan
-        self.clock = MonotonicClock()
+        self.clock = MonotonicClock(spin)
         controller = self.spec.controller
         period = 1.0 / rate
         for _ in range(WARMUP):
@@ -243,7 +244,8 @@ def _receive(conn, process, what: str, wait: float):
 
 def run_hil(config, rate: float = 100.0, duration: float = 10.0, solver: str | None = None, faults=None,
             timeout: float = TIMEOUT, deadline: float = DEADLINE, budget: float = BUDGET, status=None,
-            cpu: int | None = None, robot_cpu: int | None = None, fifo: int | None = FIFO_PRIORITY) -> HilResult:
+            cpu: int | None = None, robot_cpu: int | None = None, fifo: int | None = FIFO_PRIORITY,
+            spin: float = 0.0) -> HilResult:
     """Run the config's controller against its MuJoCo plant in a robot process, over UDP.
 
     About 90 lines, half of them this docstring: the set-up of the two processes, the
@@ -273,6 +275,12 @@ def run_hil(config, rate: float = 100.0, duration: float = 10.0, solver: str | N
         Run the loop ``SCHED_FIFO`` at priority ``fifo`` and the robot one below (it
         stands in for other hardware and must not take the loop's CPU), their memory
         locked (best effort: the notes say what the OS allowed; ``None``: not tried).
+    spin : float
+        Seconds before each wake-up that the loop busy-waits instead of sleeping
+        (:class:`~slmpc.realtime.clock.MonotonicClock`; 0: it sleeps to the deadline).
+        It trims the scheduler's wake-up latency at the price of that much CPU a cycle:
+        two-link CT-QP at 500 Hz on the 2-core VM missed 0.07-0.17 % of its slots with
+        0.3 ms against 0.20-0.43 % without (``benchmarks/bench_hil.py``).
 
     Returns
     -------
@@ -285,6 +293,8 @@ def run_hil(config, rate: float = 100.0, duration: float = 10.0, solver: str | N
     plan = faults if faults is not None else FaultPlan()
     if rate <= 0 or duration <= 0:
         raise ParameterError(f"rate and duration must be > 0, got {rate} and {duration}")
+    if not (0.0 <= spin < 1.0 / rate):
+        raise ParameterError(f"spin must be >= 0 and shorter than the period ({1.0 / rate:g} s), got {spin!r}")
     if 0 <= plan.kill_at and plan.kill_at >= duration:
         raise ParameterError(f"kill_at = {plan.kill_at} s is past the end of the run ({duration} s)")
     config = str(config)
@@ -305,10 +315,11 @@ def run_hil(config, rate: float = 100.0, duration: float = 10.0, solver: str | N
             ctrl_conn, ctrl_end = ctx.Pipe()
             child = ctx.Process(target=_controller_process, args=(dict(config=config, solver=solver, rate=rate,
                                                                        plan=plan, deadline=deadline,
-                                                                       budget=budget), ctrl_end), daemon=True)
+                                                                       budget=budget, spin=spin), ctrl_end),
+                                daemon=True)
             child.start()
         else:
-            side = _ControllerSide(config, solver, rate, plan, deadline, budget)
+            side = _ControllerSide(config, solver, rate, plan, deadline, budget, spin)
         _, port = _receive(robot_conn, robot, "robot", 120.0)
         if child is not None:
             _receive(ctrl_conn, child, "controller", 120.0)
@@ -392,7 +403,7 @@ def deadline_rows(summary: dict) -> list[list[str]]:
 
 def hil_command(config, rate: float = 100.0, duration: float = 10.0, solver: str | None = None, fault: str = "none",
                 timeout: float = TIMEOUT, out=Path("slmpc-hil"), live: bool = True, console=None,
-                as_json: bool = False) -> int:
+                as_json: bool = False, spin: float = 0.0) -> int:
     """``slmpc hil``: run, show a live status line, write the records and plots, print the statistics
     (``as_json``: one line of strict JSON, the summary, and no status line).
 
@@ -416,7 +427,8 @@ def hil_command(config, rate: float = 100.0, duration: float = 10.0, solver: str
             sys.stderr.flush()
             shown[0] = True
 
-    result = run_hil(config, rate=rate, duration=duration, solver=solver, faults=fault, timeout=timeout, status=status)
+    result = run_hil(config, rate=rate, duration=duration, solver=solver, faults=fault, timeout=timeout, status=status,
+                     spin=spin)
     if shown[0]:
         sys.stderr.write("\n")
     paths = result.save(out)
