@@ -214,9 +214,10 @@ def test_compiled_taylor_terms_equal_the_numpy_dynamics_and_jacobian(n):
     """PlanarChain.taylor_terms (one compiled call) against its NumPy dynamics and
     closed-form Jacobian, and those against central differences; the inner PD's (in the
     kernel with its own or no gravity compensation, by the chain rule on the arm's
-    kernel with a second arm's) against its own NumPy jacobian;
-    a subclass (TwoLink) and a clipped PD torque take the NumPy path."""
+    kernel with a second arm's) against its own NumPy jacobian; TwoLink and OneLink in
+    the kernels, a user's subclass and a clipped PD torque on the NumPy path."""
     from slmpc.models.base import Model
+    from slmpc.models.rigid import PlanarChain, RigidArm
 
     rng = np.random.default_rng(30 + n)
     arm = slmpc.robots.planar_chain(n, m=rng.uniform(0.5, 2.0, n), l=rng.uniform(0.2, 1.0, n), friction=0.2)
@@ -233,11 +234,26 @@ def test_compiled_taylor_terms_equal_the_numpy_dynamics_and_jacobian(n):
             Jx_fd, Ju_fd = Model.jacobian(model, x, u)
             np.testing.assert_allclose(Jx, Jx_fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(Jx_fd).max()))
             np.testing.assert_allclose(Ju, Ju_fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(Ju_fd).max()))
-    two = slmpc.robots.two_link()
+    # TwoLink and OneLink take the kernels too (their closed forms are the chain's
+    # matrices); another subclass keeps its own methods
+    for closed in (slmpc.robots.two_link(friction=0.2), slmpc.robots.one_link()):
+        x, u = rng.standard_normal(2 * closed.n), rng.standard_normal(closed.n)
+        f, Jx, Ju = closed.taylor_terms(x, u)
+        np.testing.assert_allclose(f, closed.dynamics(x, u), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(Jx, closed.jacobian(x, u)[0], rtol=1e-9, atol=1e-9)
+        for got, want in zip(closed.factorized(x), RigidArm.factorized(closed, x)):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
+
+    class Stiffer(PlanarChain):
+        def mass_matrix(self, q):
+            return 2.0 * super().mass_matrix(q)
+
+    own = Stiffer(2)
     x, u = rng.standard_normal(4), rng.standard_normal(2)
-    f, Jx, Ju = two.taylor_terms(x, u)
-    np.testing.assert_array_equal(f, two.dynamics(x, u))
-    np.testing.assert_array_equal(Jx, two.jacobian(x, u)[0])
+    f, Jx, Ju = own.taylor_terms(x, u)
+    np.testing.assert_array_equal(f, own.dynamics(x, u))
+    np.testing.assert_array_equal(Jx, own.jacobian(x, u)[0])
+    np.testing.assert_array_equal(own.factorized(x)[0], RigidArm.factorized(own, x)[0])
     clipped = slmpc.robots.inner_pd(slmpc.robots.planar_chain(n, tau_max=0.5), kp=20.0, kd=5.0)
     x = np.concatenate([np.full(n, 1.0), np.zeros(n)])
     f, Jx, Ju = clipped.taylor_terms(x, np.zeros(n))  # the PD asks for 20 N m: clipped
@@ -287,19 +303,39 @@ def test_compiled_inner_pd_factorization_equals_the_composition(compensation):
 
 
 def test_inner_pd_on_a_chain_subclass_composes_its_factorization():
-    """A two-link arm keeps its own closed form: the PD is composed with it."""
-    model = slmpc.robots.inner_pd(slmpc.robots.two_link(), kp=5.0, kd=1.0)
+    """A user's subclass of the chain keeps its own matrices: the PD is composed with
+    them. The two-link arm, whose closed form is the chain's, takes the compiled call,
+    equal to the composition to rounding."""
+    from slmpc.models.rigid import PlanarChain
+
+    class Heavier(PlanarChain):
+        def mass_matrix(self, q):
+            return 1.5 * super().mass_matrix(q)
+
     x = np.array([0.3, -0.2, 0.1, 0.4])
+    model = slmpc.robots.inner_pd(Heavier(2), kp=5.0, kd=1.0)
     assert model.arm.pd_factorized(x, model.kp, model.kd, True) is None
     for got, want in zip(model.factorized(x), model.composed_factorization(x)):
         np.testing.assert_array_equal(got, want)
+    two = slmpc.robots.inner_pd(slmpc.robots.two_link(), kp=5.0, kd=1.0)
+    assert two.arm.pd_factorized(x, two.kp, two.kd, True) is not None
+    for got, want in zip(two.factorized(x), two.composed_factorization(x)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
 
 
 def test_compiled_inner_pd_factorization_fails_as_the_composition_on_a_non_finite_state():
-    """A NaN angle makes the mass matrix NaN: the Cholesky factorization gives up and
-    LAPACK's inverse raises, as in the composition with the chain's factorization."""
+    """A NaN angle: the compiled factorization and the composition both hand back the
+    NumPy form's matrices, NaN where the angle enters (not a LAPACK error from inside a
+    kernel), and the step problem names the bad start with its typed error."""
+    from slmpc.errors import ParameterError
+    from slmpc.problem import OCP
+
     model = slmpc.robots.inner_pd(slmpc.robots.planar_chain(3), kp=5.0, kd=1.0)
     x = np.array([np.nan, 0.0, 0.0, 0.0, 0.0, 0.0])
-    for factorization in (model.factorized, model.composed_factorization):
-        with pytest.raises(np.linalg.LinAlgError, match="must not contain infs or NaNs"):
-            factorization(x)
+    (A, B, c), (A0, B0, c0) = model.factorized(x), model.composed_factorization(x)
+    for got, want in ((A, A0), (B, B0), (c, c0)):
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+        assert np.isnan(got).any()
+    ocp = OCP.create(model, linearization="fixed_state")
+    with pytest.raises(ParameterError, match="x_start must be finite"):
+        ocp.discrete_model(ocp.create_data(), x, np.zeros(3))

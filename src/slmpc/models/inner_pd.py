@@ -23,7 +23,7 @@ import numpy as np
 from .._validate import bounds_pair, checked_keywords, per_joint
 from ..errors import ArgumentTypeError
 from .base import Model
-from .rigid import PlanarChain, RigidArm
+from .rigid import _CHAIN_KERNEL_TYPES, RigidArm
 
 
 class InnerPD(Model):
@@ -151,7 +151,7 @@ class InnerPD(Model):
         if type(self.arm).jacobian is Model.jacobian or x.shape != (2 * n,) or u.shape != (n,):
             return super().taylor_terms(x, u)
         own = self._g_hat_arm is self.arm
-        if type(self.arm) is PlanarChain and (own or self._g_hat_arm is None):
+        if type(self.arm) in _CHAIN_KERNEL_TYPES and (own or self._g_hat_arm is None):
             from ._chain_taylor import chain_taylor
 
             arm = self.arm

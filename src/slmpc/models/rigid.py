@@ -19,6 +19,8 @@ one call.
 
 from __future__ import annotations
 
+import math
+
 from abc import abstractmethod
 
 import numpy as np
@@ -220,14 +222,17 @@ class PlanarChain(RigidArm):
         return np.cumsum(q, axis=-1)
 
     def factorized(self, x):
-        """Corrected eq. (2.3) in one compiled call (``slmpc.models._chain_kernels``);
-        subclasses with their own closed-form matrices (``TwoLink``, ``OneLink``) keep
+        """Corrected eq. (2.3) in one compiled call (``slmpc.models._chain_kernels``), for
+        this class and for ``TwoLink`` and ``OneLink``, whose closed-form matrices are the
+        chain's (equal to rounding: the tests compare them); other subclasses keep
         :meth:`RigidArm.factorized`."""
-        if type(self) is not PlanarChain:
+        x = np.asarray(x, dtype=float)
+        # a non-finite state: the NumPy form, whose matrices carry the NaN where it
+        # enters (the kernel's LAPACK inverse would raise on it instead)
+        if type(self) not in _CHAIN_KERNEL_TYPES or not math.isfinite(x.sum()):
             return super().factorized(x)
         from ._chain_kernels import chain_factorized
 
-        x = np.asarray(x, dtype=float)
         n = self.n
         return chain_factorized(self._M, self._mu, self.inertia, self.friction, self.g,
                                 np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]))
@@ -236,7 +241,8 @@ class PlanarChain(RigidArm):
         """The factorization under the joint PD of :class:`~slmpc.models.InnerPD`,
         ``tau = K_p (u - q) - K_d q' + g_hat(q)`` with ``g_hat`` this chain's gravity
         (``compensate``) or zero, in one compiled call (``slmpc.models._chain_kernels``);
-        ``None`` for subclasses, whose own :meth:`factorized` the PD then composes with.
+        ``None`` for subclasses other than ``TwoLink`` and ``OneLink``, whose own
+        :meth:`factorized` the PD then composes with.
 
         Parameters
         ----------
@@ -249,11 +255,13 @@ class PlanarChain(RigidArm):
         -------
         (A (2n, 2n), B (2n, n), c (2n,)) or None
         """
-        if type(self) is not PlanarChain:
+        if type(self) not in _CHAIN_KERNEL_TYPES:
             return None
         x = np.ascontiguousarray(x, dtype=float)
         if x.shape != (2 * self.n,):  # the kernel reads x[:n] and x[n:] unchecked
             raise ShapeError(f"x has shape {x.shape}, expected ({2 * self.n},)")
+        if not math.isfinite(x.sum()):  # as factorized: the NumPy composition
+            return None
         return chain_factorized_pd(self._M, self._mu, self.inertia, self.friction, self.g, x, kp, kd, compensate)
 
     def mass_matrix(self, q):
@@ -322,14 +330,14 @@ class PlanarChain(RigidArm):
 
     def taylor_terms(self, x, u):
         """``(f, df/dx, df/du)`` at ``(x, u)`` in one compiled call
-        (``slmpc.models._chain_taylor``) for this class itself; subclasses with their
-        own closed-form matrices (``TwoLink``, ``OneLink``), a non-finite point or a
-        mass matrix that is not positive definite take
+        (``slmpc.models._chain_taylor``) for this class, ``TwoLink`` and ``OneLink``
+        (as :meth:`factorized`); other subclasses, a non-finite point or a mass matrix
+        that is not positive definite take
         :meth:`~slmpc.models.rigid.RigidArm.dynamics` and :meth:`jacobian` (the
         reference the tests compare the kernel with)."""
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         n = self.n
-        if type(self) is PlanarChain and x.shape == (2 * n,) and u.shape == (n,):
+        if type(self) in _CHAIN_KERNEL_TYPES and x.shape == (2 * n,) and u.shape == (n,):
             from ._chain_taylor import chain_taylor
 
             f, Jx, Ju, ok = chain_taylor(self._M, self._mu, self.inertia, self.friction, self.g,
@@ -421,3 +429,7 @@ class OneLink(PlanarChain):
     def gravity(self, q):
         q = np.asarray(q, dtype=float)
         return self.m[0] * self.lc[0] * self.g * np.cos(q)
+
+
+#: the classes whose matrices are the planar chain's own, so its compiled kernels serve them
+_CHAIN_KERNEL_TYPES = (PlanarChain, TwoLink, OneLink)
