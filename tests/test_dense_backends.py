@@ -337,6 +337,7 @@ def kernel_loop_flops(problem) -> int:
                 flops += m * (2 * ns + 1)  # lin
                 flops += ns * (2 * ns + 2)  # e' Q e
                 flops += nb * (2 * nb + 3)  # R u_ref, lin, const
+            flops += 1  # the segment's constant into the total
             flops += m * 2 * ns  # My t + lin
             flops += 3 * ns  # t'(My t + 2 lin)
             flops += ns * 2 * ns  # f_{s+1}

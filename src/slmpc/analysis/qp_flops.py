@@ -11,7 +11,8 @@ block (``m = ns + nb``, ``L`` the segments' lengths, ``Lmax`` the longest, ``n =
   ``M_{i+1} = M_i + Phi_i' Q Phi_i`` (``ns m (m + 1)``), ``Phi_{i+1} = A Phi_i + [0, B]``
   and ``d_{i+1} = A d_i + c`` (``2 ns^2 m + ns nb + 2 ns^2``);
 - forward, per segment: ``M_L + L R`` (``2 nb^2``); per step of it the linear term and
-  the constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``); ``My t + lin``
+  the constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``), then the
+  segment's constant into the total (``1``); ``My t + lin``
   (``2 ns m``), ``t'(My t + 2 lin)`` (``3 ns``) and the free response's next state
   (``2 ns^2``); then the terminal cost (``ns + 2 ns^2 + 2 ns``);
 - backward, per segment: ``V [Phi_x, Gamma]`` (``2 ns^2 m``), ``K`` and the diagonal
@@ -61,7 +62,7 @@ def condensing_flops(problem) -> int:
     m = ns + nb
     setup = int(lengths.max()) * (2 * ns * ns * m + ns * m * (m + 1) + 2 * ns * ns * m + ns * nb + 2 * ns * ns)
     per_step = ns + m * (2 * ns + 1) + 2 * ns * ns + 2 * ns + 2 * nb * nb + 3 * nb
-    forward = sum(2 * nb * nb + int(L) * per_step + 2 * ns * m + 3 * ns + 2 * ns * ns for L in lengths)
+    forward = sum(2 * nb * nb + int(L) * per_step + 1 + 2 * ns * m + 3 * ns + 2 * ns * ns for L in lengths)
     terminal = ns + 2 * ns * ns + 2 * ns
     backward = S * (2 * ns * ns * m + 2 * nb * ns * m + nb * nb + nb * (2 * ns + 1) + 2 * ns * ns + 2 * ns**3
                     + ns * (ns - 1))

@@ -17,16 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True)
-def _suffix_sums(X, out):
-    """``out = L^T X L`` (``out[i, j] = sum_{a >= i, b >= j} X[a, b]``)."""
-    n = X.shape[0]
-    for i in range(n - 1, -1, -1):
-        row = 0.0
-        for j in range(n - 1, -1, -1):
-            row += X[i, j]
-            out[i, j] = row + (out[i + 1, j] if i + 1 < n else 0.0)
+from ._chain_kernels import _suffix_sums
 
 
 @njit(cache=True)

@@ -132,6 +132,48 @@ def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
 
 
 @njit(cache=True)
+def _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My, lin, e):
+    """A segment's stage cost as a quadratic in ``y = [x_b; u]`` under the free response
+    ``d_i`` of its ``L`` steps from step ``k0``: fills ``My (m, m)`` (``M_L + L R`` in the
+    input block) and ``lin (m,)``, and returns its constant (references as in
+    :func:`_condense_one`; ``e (ns,)`` is scratch)."""
+    ns, nb = Q.shape[0], R.shape[0]
+    m = ns + nb
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    for r in range(m):
+        for col in range(m):
+            My[r, col] = Mcum[L, r, col]
+        lin[r] = 0.0
+    for a in range(nb):
+        for b in range(nb):
+            My[ns + a, ns + b] += L * R[a, b]
+    const = 0.0
+    for i in range(L):
+        k = k0 + i
+        kx = k if moving_x else 0
+        for a in range(ns):
+            e[a] = d[i, a] - x_ref[kx, a]
+        for r in range(m):
+            acc = 0.0
+            for a in range(ns):
+                acc += QPhi[i, a, r] * e[a]
+            lin[r] += acc
+        for a in range(ns):
+            acc = 0.0
+            for b in range(ns):
+                acc += Q[a, b] * e[b]
+            const += e[a] * acc
+        ku = k if moving_u else 0
+        for a in range(nb):
+            acc = 0.0
+            for b in range(nb):
+                acc += R[a, b] * u_ref[ku, b]
+            lin[ns + a] -= acc
+            const += u_ref[ku, a] * acc
+    return const
+
+
+@njit(cache=True)
 def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, Mj):
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
@@ -156,7 +198,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     n = Pj.shape[0]
     S = n // nb
     m = ns + nb
-    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    moving_x = x_ref.shape[0] > 1
     first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e, Ab, An, MA = ws  # t = [f_b; 0], Mt = My t + lin
     sens = Mj.shape[0] > 0  # Ab = d x_b / d x0, MA = d Mt / d x0
     _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
@@ -173,35 +215,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
         off = s * nb
         ncol = off  # columns of G that can be non-zero (segments already entered)
         # the segment's cost in y = [x_b; u]: My, lin, and its constant
-        for r in range(m):
-            for col in range(m):
-                My[r, col] = Mcum[L, r, col]
-            lin[r] = 0.0
-        for a in range(nb):
-            for b in range(nb):
-                My[ns + a, ns + b] += L * R[a, b]
-        for i in range(L):
-            k = k0 + i
-            kx = k if moving_x else 0
-            for a in range(ns):
-                e[a] = d[i, a] - x_ref[kx, a]
-            for r in range(m):
-                acc = 0.0
-                for a in range(ns):
-                    acc += QPhi[i, a, r] * e[a]
-                lin[r] += acc
-            for a in range(ns):
-                acc = 0.0
-                for b in range(ns):
-                    acc += Q[a, b] * e[b]
-                const += e[a] * acc
-            ku = k if moving_u else 0
-            for a in range(nb):
-                acc = 0.0
-                for b in range(nb):
-                    acc += R[a, b] * u_ref[ku, b]
-                lin[ns + a] -= acc
-                const += u_ref[ku, a] * acc
+        const += _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My, lin, e)
         # y = T z + t with T = [G_b; E_s], t = [f_b; 0]
         for r in range(m):
             t[r] = xf[r] if r < ns else 0.0
@@ -335,7 +349,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     n = Pj.shape[0]
     S = n // nb
     m = ns + nb
-    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    moving_x = x_ref.shape[0] > 1
     first, Phi, d, QPhi, Mcum = ws[0], ws[1], ws[2], ws[3], ws[4]
     e = ws[9]
     sens = Mj.shape[0] > 0
@@ -347,35 +361,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     const = 0.0
     for s in range(S):
         k0, L = first[s], first[s + 1] - first[s]
-        for r in range(m):
-            for col in range(m):
-                My[s, r, col] = Mcum[L, r, col]
-            lin[r] = 0.0
-        for a in range(nb):
-            for b in range(nb):
-                My[s, ns + a, ns + b] += L * R[a, b]
-        for i in range(L):
-            k = k0 + i
-            kx = k if moving_x else 0
-            for a in range(ns):
-                e[a] = d[i, a] - x_ref[kx, a]
-            for r in range(m):
-                acc = 0.0
-                for a in range(ns):
-                    acc += QPhi[i, a, r] * e[a]
-                lin[r] += acc
-            for a in range(ns):
-                acc = 0.0
-                for b in range(ns):
-                    acc += Q[a, b] * e[b]
-                const += e[a] * acc
-            ku = k if moving_u else 0
-            for a in range(nb):
-                acc = 0.0
-                for b in range(nb):
-                    acc += R[a, b] * u_ref[ku, b]
-                lin[ns + a] -= acc
-                const += u_ref[ku, a] * acc
+        const += _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My[s], lin, e)
         for r in range(m):
             acc = lin[r]
             for a in range(ns):
