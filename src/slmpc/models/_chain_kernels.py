@@ -63,44 +63,53 @@ def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
 
 
 @njit(cache=True)
-def _cholesky_terms(D, C, g):
-    """``(D^-1, D^-1 C, D^-1 g, ok)`` by a Cholesky factorization of the (symmetric
-    positive definite) mass matrix and triangular solves on ``[I, C, g]``, in plain
-    loops: no LAPACK or BLAS call, whose set-up costs more than this arithmetic on a
-    few joints and much more when the control loop finds it out of cache.
-    ``ok`` is False where a pivot is not positive (or not finite): the caller then
-    takes LAPACK's inverse, as :func:`chain_factorized` does."""
-    n = D.shape[0]
+def _cholesky_solve_columns(D, X):
+    """Overwrite ``X (n, k)`` with ``D^-1 X`` for the symmetric positive definite ``D``
+    (left intact), by a Cholesky factorization and triangular solves in plain loops: no
+    LAPACK or BLAS call, whose set-up costs more than this arithmetic on a few joints and
+    much more when the control loop finds it out of cache. False (``X`` incomplete) where
+    a pivot is not positive or not finite."""
+    n, k = X.shape
     L = np.zeros((n, n))
-    X = np.zeros((n, 2 * n + 1))
     for a in range(n):
         for b in range(a + 1):
             acc = D[a, b]
-            for k in range(b):
-                acc -= L[a, k] * L[b, k]
+            for p in range(b):
+                acc -= L[a, p] * L[b, p]
             if a == b:
                 if not (acc > 0.0 and acc < np.inf):
-                    return X[:, :n], X[:, n:2 * n], X[:, 2 * n], False
+                    return False
                 L[a, a] = np.sqrt(acc)
             else:
                 L[a, b] = acc / L[b, b]
+    for col in range(k):  # L Y = R, then L' X = Y, column by column
+        for a in range(n):
+            acc = X[a, col]
+            for p in range(a):
+                acc -= L[a, p] * X[p, col]
+            X[a, col] = acc / L[a, a]
+        for a in range(n - 1, -1, -1):
+            acc = X[a, col]
+            for p in range(a + 1, n):
+                acc -= L[p, a] * X[p, col]
+            X[a, col] = acc / L[a, a]
+    return True
+
+
+@njit(cache=True)
+def _cholesky_terms(D, C, g):
+    """``(D^-1, D^-1 C, D^-1 g, ok)`` by :func:`_cholesky_solve_columns` on ``[I, C, g]``.
+    ``ok`` is False where a pivot is not positive (or not finite), or the result not
+    finite: the caller then takes LAPACK's inverse, as :func:`chain_factorized` does."""
+    n = D.shape[0]
+    X = np.zeros((n, 2 * n + 1))
     for a in range(n):
         X[a, a] = 1.0
         for b in range(n):
             X[a, n + b] = C[a, b]
         X[a, 2 * n] = g[a]
-    m = 2 * n + 1
-    for col in range(m):  # L Y = R, then L' X = Y, column by column
-        for a in range(n):
-            acc = X[a, col]
-            for k in range(a):
-                acc -= L[a, k] * X[k, col]
-            X[a, col] = acc / L[a, a]
-        for a in range(n - 1, -1, -1):
-            acc = X[a, col]
-            for k in range(a + 1, n):
-                acc -= L[k, a] * X[k, col]
-            X[a, col] = acc / L[a, a]
+    if not _cholesky_solve_columns(D, X):
+        return X[:, :n], X[:, n:2 * n], X[:, 2 * n], False
     for a in range(n):
         if not np.isfinite(X[a, a]):
             return X[:, :n], X[:, n:2 * n], X[:, 2 * n], False

@@ -17,39 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chain_kernels import _suffix_sums
-
-
-@njit(cache=True)
-def _cholesky_solve_columns(D, X):
-    """Overwrite ``X (n, k)`` with ``D^-1 X`` for the symmetric ``D`` (left intact);
-    False when ``D`` is not positive definite to working precision."""
-    n, k = X.shape
-    Lc = np.zeros((n, n))
-    for j in range(n):
-        acc = D[j, j]
-        for p in range(j):
-            acc -= Lc[j, p] * Lc[j, p]
-        if not acc > 0.0:
-            return False
-        Lc[j, j] = np.sqrt(acc)
-        for i in range(j + 1, n):
-            acc = D[i, j]
-            for p in range(j):
-                acc -= Lc[i, p] * Lc[j, p]
-            Lc[i, j] = acc / Lc[j, j]
-    for c in range(k):
-        for i in range(n):
-            acc = X[i, c]
-            for p in range(i):
-                acc -= Lc[i, p] * X[p, c]
-            X[i, c] = acc / Lc[i, i]
-        for i in range(n - 1, -1, -1):
-            acc = X[i, c]
-            for p in range(i + 1, n):
-                acc -= Lc[p, i] * X[p, c]
-            X[i, c] = acc / Lc[i, i]
-    return True
+from ._chain_kernels import _cholesky_solve_columns, _suffix_sums
 
 
 @njit(cache=True)
