@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .._kernel_flags import FASTMATH
+
 #: Armijo constant of the projected line search
 ARMIJO = 1e-4
 #: backtracking halvings before a projected Newton line search gives up
@@ -37,7 +39,7 @@ SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 
 # ----------------------------------------------------------------------------------------
 # per block
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _product(W, Ab, rows, inner, out):
     """``out[:rows] = W[:rows, :inner] @ Ab`` (``Ab (inner, ns)``), no views made."""
     cols = Ab.shape[1]
@@ -49,7 +51,7 @@ def _product(W, Ab, rows, inner, out):
             out[r, b] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _add_gradient_sensitivity(Mj, G, X, ncol):
     """``Mj[:ncol] += 2 G[:, :ncol]' X[:ns]``: a term of ``dq/dx0``."""
     ns, cols = G.shape[0], X.shape[1]
@@ -61,7 +63,7 @@ def _add_gradient_sensitivity(Mj, G, X, ncol):
                     Mj[col, b] += g2 * X[a, b]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _segment_workspace(seg, segments, ns, nb):
     """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
     segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
@@ -82,7 +84,7 @@ def _segment_workspace(seg, segments, ns, nb):
             np.empty((ns, ns)), np.empty((ns, ns)), np.empty((m, ns)))
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
     """A segment's step maps for every length ``i = 0 .. Lmax``: ``Phi_i = [A^i,
     sum_{j<i} A^j B]`` (``(ns, m)``), ``d_i = sum_{j<i} A^j c``, ``Q Phi_i`` and the
@@ -131,7 +133,7 @@ def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
             d[i + 1, a] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My, lin, e):
     """A segment's stage cost as a quadratic in ``y = [x_b; u]`` under the free response
     ``d_i`` of its ``L`` steps from step ``k0``: fills ``My (m, m)`` (``M_L + L R`` in the
@@ -173,7 +175,7 @@ def _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My, lin, e):
     return const
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, f, xn, xf, Wf, ws, Mj):
     """Fill ``Pj (n, n)`` and ``qj (n,)`` (zeroed by the caller); return the constant.
 
@@ -314,7 +316,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     return const
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _backward_workspace(segments, ns, nb):
     """The buffers of :func:`_condense_backward`, made once per call of a batched kernel
     and shared by its blocks (a block's call would otherwise allocate sixteen arrays)."""
@@ -325,7 +327,7 @@ def _backward_workspace(segments, ns, nb):
             np.empty((ns, ns)), np.empty((ns, ns)))
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw, Mj):
     """:func:`_condense_one` by a backward recursion: the same ``Pj``, ``qj``, ``Mj`` and
     constant (its arguments, less the forward sensitivities' buffers, and its own
@@ -518,7 +520,7 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     return const
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _cholesky_solve(M, rhs, idx, m, L, y):
     """Solve ``M[idx, idx] y = rhs[idx]`` into ``y[:m]``; False if not positive definite."""
     for a in range(m):
@@ -546,7 +548,7 @@ def _cholesky_solve(M, rhs, idx, m, L, y):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _gradient_and_residual(P, q, lo, hi, z, g):
     """``g = P z + q``; return ``(max|r|, max|Pz|)`` with ``r`` the projected gradient."""
     n = q.shape[0]
@@ -568,7 +570,7 @@ def _gradient_and_residual(P, q, lo, hi, z, g):
     return res, pzmax
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _box_qp_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, g, d, zt, L, y, free):
     """Box QP from ``z`` (projected, then updated in place).
 
@@ -635,7 +637,7 @@ def _box_qp_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, g, d, zt, L, y, fre
     return _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d, L, y, free)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d, L, y, free):
     """Primal active-set method for the box QP from the feasible ``z`` (in place).
 
@@ -701,7 +703,7 @@ def _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d,
         at_minimizer = block < 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
     """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost (references as in
     :func:`_condense_one`)."""
@@ -740,7 +742,7 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
 
 # ----------------------------------------------------------------------------------------
 # batched over blocks
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensitivity, forward=False):
     J, ns, nb = Bd.shape
     n = segments * nb
@@ -762,7 +764,7 @@ def _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, sensit
     return P, q, const, M
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     """Condensed QP of every block.
 
@@ -786,7 +788,7 @@ def condense_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     return P, q, const
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def condense_blocks_sensitivity(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     """:func:`condense_blocks` and ``M (J, n, ns)``, the gradient's sensitivity to the
     start state: ``q(x0') = q(x0) + M (x0' - x0)`` (the real-time-iteration split
@@ -794,14 +796,14 @@ def condense_blocks_sensitivity(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, se
     return _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, True)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def condense_blocks_forward(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
     """:func:`condense_blocks_sensitivity` by the forward recursion (:func:`_condense_one`):
     the second implementation the tests compare the backward one with."""
     return _condense_all(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, segments, True, True)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def box_qp_blocks(P, q, lo, hi, z0, eps_abs, eps_rel, max_iter):
     """Projected Newton on every block's box QP.
 
@@ -839,7 +841,7 @@ def box_qp_blocks(P, q, lo, hi, z0, eps_abs, eps_rel, max_iter):
     return z, iterations, status, residual
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
     """States and cost of one candidate per block.
 
@@ -864,7 +866,7 @@ def rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
     return cost, X.transpose(1, 0, 2).copy()
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, inputs, seg, segments, nx, nu,
                  z0, eps_abs, eps_rel, max_iter):
     """Condense, solve and roll out every block; scatter to full vectors.
@@ -991,7 +993,20 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
 
 # ----------------------------------------------------------------------------------------
 # iterated Coupled Torque
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
+def quadratic(P, q, z):
+    """``1/2 z'P z + q'z`` of one plan (``P (n, n)``, ``q, z (n,)``)."""
+    n = q.shape[0]
+    total = 0.0
+    for i in range(n):
+        acc = 0.0
+        for col in range(n):
+            acc += P[i, col] * z[col]
+        total += z[i] * (0.5 * acc + q[i])
+    return total
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_abs, eps_rel, max_iter):
     """:func:`slmpc.solvers.cooperative.cooperate` compiled, each joint's best response
     by :func:`_box_qp_one`: the same iterations (the NumPy form is the tests' oracle).
@@ -1104,7 +1119,7 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
 
 # ----------------------------------------------------------------------------------------
 # the real-time-iteration split: the Hessian factorized at the preparation
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def cholesky_blocks(P):
     """Lower Cholesky factors ``L (J, n, n)`` of every block's Hessian and ``ok (J,)``
     (False where one is not positive definite to working precision; its ``L`` unset)."""
@@ -1129,7 +1144,7 @@ def cholesky_blocks(P):
     return L, ok
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, eps_abs, eps_rel, max_iter):
     """:func:`box_qp_blocks` with the Hessians' factors made ahead: a block whose
     unconstrained minimizer ``-P^-1 q`` (two triangular solves with ``L``) lies inside
@@ -1172,7 +1187,7 @@ def box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, eps_abs, eps_rel, max_ite
     return z, iterations, status, residual
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def feedback_blocks(P, L, ok, q_hat, M, x0, x_hat, lo, hi, z0, Ad, Bd, cd, x_ref, u_ref, Q, R, Q_f, seg,
                     eps_abs, eps_rel, max_iter):
     """The split's feedback in one call: the gradient moved to the measured start

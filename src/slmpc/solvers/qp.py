@@ -48,6 +48,7 @@ for a spectral radius of 1.07).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -58,6 +59,7 @@ from .._validate import checked_keywords, positive_float, positive_int
 from ..errors import ArgumentTypeError, ShapeError, unknown_option
 from ..problem import LinearProblem, LTVProblem, segment_of_step
 from .base import Capabilities, SolveResult, Solver, Status
+from .cooperative import _STALL, CooperativeResult, block_variables, cooperate
 
 BACKENDS = ("auto", "osqp", "batched", "daqp")
 #: OSQP's infinity; bounds beyond it are clipped
@@ -452,6 +454,8 @@ class QPSolver(Solver):
         self._daqp = None
         self._osqp_key: tuple | None = None
         self._pattern = None
+        # iterated Coupled Torque's (block index, (S, nu), var, mask)
+        self._coupled_layout: tuple | None = None
 
     # ------------------------------------------------------------------------------------
     def backend_for(self, problem: LinearProblem) -> str:
@@ -535,8 +539,6 @@ class QPSolver(Solver):
         that is lower on the coupled cost, so that iterations add up over the steps
         (:mod:`slmpc.solvers.cooperative`); the result's cost and prediction are the
         coupled model's, ``info["coupling"]`` the costs and steps of the iterations."""
-        from .cooperative import block_variables, cooperate
-
         full, S, nu = problem.coupled, problem.segments, problem.nu
         m = full.model
         seg = segment_layout(full.horizon, S)[0]
@@ -546,32 +548,41 @@ class QPSolver(Solver):
         else:
             cq = condense(full)
             P, q, const = cq.P, cq.q, cq.const
-        lo, hi = np.tile(full.lo, (1, S))[0], np.tile(full.hi, (1, S))[0]
-        var, mask = block_variables(problem.index, S, nu)
+        lo, hi = np.empty(S * nu), np.empty(S * nu)
+        lo.reshape(S, nu)[:] = full.lo[0]
+        hi.reshape(S, nu)[:] = full.hi[0]
+        layout = self._coupled_layout
+        if layout is None or layout[0] is not problem.index or layout[1] != (S, nu):
+            # the joints' variables depend on the block layout only: made once per layout
+            var, mask = block_variables(problem.index, S, nu)
+            layout = self._coupled_layout = (problem.index, (S, nu), var, mask, var[mask], mask.reshape(-1))
+        var, mask = layout[2], layout[3]
+        jit = self._use_jit()
         eps = self.tolerances("batched")
 
         def box(Pb, qb, lob, hib, zb):
-            if self._use_jit():
+            if jit:
                 return _kernels().box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
             return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
         start, started = frozen.u.reshape(-1), "frozen"
         if warm is not None:
-            shifted = np.clip(problem.to_full(np.asarray(warm).reshape(problem.n_blocks, S, problem.block_inputs))
-                              .reshape(-1), lo, hi)
-            if np.all(np.isfinite(shifted)) and not (_quadratic(P[0], q[0], start) <= _quadratic(P[0], q[0], shifted)):
+            # the block plan scattered to the full one (what problem.to_full does), clipped
+            shifted = np.zeros(S * nu)
+            shifted[layout[4]] = np.asarray(warm, dtype=float).reshape(-1)[layout[5]]
+            shifted = np.minimum(np.maximum(shifted, lo), hi)
+            quadratic = _kernels().quadratic if jit else _quadratic
+            if math.isfinite(shifted.sum()) and not (quadratic(P[0], q[0], start) <= quadratic(P[0], q[0], shifted)):
                 start, started = shifted, "warm"
-        if self._use_jit():
-            from .cooperative import _STALL, CooperativeResult
-
+        if jit:
             z, costs, steps, done, _ = _kernels().cooperate_blocks(P[0], q[0], float(const[0]), lo, hi, start, var,
                                                                    mask, problem.iterations, _STALL, *eps,
                                                                    self.max_iter)
             run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
         else:
             run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
-        U = np.clip(run.z.reshape(S, nu), full.lo[0], full.hi[0])
-        if self._use_jit() and full.state_limits is None:  # compiled: the NumPy rollout costs more than the rest
+        U = np.minimum(np.maximum(run.z.reshape(S, nu), full.lo[0]), full.hi[0])
+        if jit and full.state_limits is None:  # compiled: the NumPy rollout costs more than the rest
             costs, X = _kernels().rollout_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
                                                  full.Q_f, seg, U[None])
             cost, x_pred = float(costs.sum()), full.index.scatter_state(X, full.nx)
@@ -791,9 +802,9 @@ class QPSolver(Solver):
 
 
 def _quadratic(P: np.ndarray, q: np.ndarray, z: np.ndarray) -> float:
-    """``1/2 z'P z + q'z`` (NaN for a non-finite plan)."""
+    """``1/2 z'P z + q'z`` (NaN for a non-finite plan; no floating-point warnings)."""
     with np.errstate(all="ignore"):
-        return float(0.5 * z @ P @ z + q @ z)
+        return float(z @ (0.5 * (P @ z) + q))
 
 
 class PreparedQP:
