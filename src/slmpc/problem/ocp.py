@@ -588,7 +588,7 @@ class OCP:
         (``None`` when there is none or its layout does not match)."""
         if blocks is None or blocks.shape != (data.n_blocks, self.segments, data.block_inputs):
             return None
-        return np.einsum("ts,jsb->jtb", data.shift, blocks)
+        return np.matmul(data.shift, blocks)  # (S, S) @ (J, S, nb), broadcast over the blocks
 
 
 @dataclass(eq=False)

@@ -633,7 +633,9 @@ class QPSolver(Solver):
                 warm = np.asarray(warm, dtype=float)
             except (TypeError, ValueError):
                 raise ArgumentTypeError(f"warm must be an array of numbers, got {type(warm).__name__}") from None
-            if np.isfinite(warm).all():
+            if math.isfinite(warm.sum()):  # a finite sum: finite entries (NaN and inf propagate)
+                return warm.reshape(J, S * nb), False
+            if np.isfinite(warm).all():  # the sum overflowed
                 return warm.reshape(J, S * nb), False
         return np.tile(problem.u_ref, (1, S)), True
 
