@@ -11,7 +11,7 @@ from slmpc.errors import ParameterError
 from slmpc.linearization.blocks import partition_blocks
 from slmpc.models.base import JointBlock
 from slmpc.solvers import QPSolver
-from slmpc.solvers.cooperative import block_variables, cooperate
+from slmpc.solvers.cooperative import block_variables, cooperate, full_plan
 from slmpc.solvers.qp import box_qp
 
 
@@ -157,3 +157,37 @@ def test_ga_iterations_never_raise_the_coupled_cost(solver):
     coupled = problem.coupled
     assert result.cost == pytest.approx(coupled.predict(coupled.to_blocks(result.u))[0], rel=1e-9)
     assert np.all(result.u >= ctrl.u_min - 1e-12) and np.all(result.u <= ctrl.u_max + 1e-12)
+
+
+@pytest.mark.parametrize("padded", [False, True])
+def test_full_plan_scatters_the_blocks_as_the_layout_says(padded, rng):
+    """The iterated step's warm start: a block plan made full by the joints' variable map,
+    against the layout's definition walked entry by entry (padding dropped)."""
+    joints = (JointBlock("a", (0, 2), (0, 2)), JointBlock("b", (1, 3), (1,))) if padded else \
+        tuple(JointBlock(f"j{j}", (j,), (j,)) for j in range(3))
+    index = partition_blocks(joints)
+    nu = sum(len(j.inputs) for j in joints)
+    segments = 4
+    J, nb = index.inputs.shape
+    var, mask = block_variables(index, segments, nu)
+    blocks = rng.standard_normal((J, segments, nb))
+    want = np.zeros(segments * nu)
+    for j in range(J):
+        for s in range(segments):
+            for b in range(nb):
+                if index.inputs[j, b] >= 0:
+                    want[s * nu + index.inputs[j, b]] = blocks[j, s, b]
+    got = full_plan(blocks, segments * nu, var[mask], mask.ravel())
+    np.testing.assert_array_equal(got, want)
+    assert (index.inputs < 0).any() == padded
+
+
+def test_compiled_quadratic_is_the_quadratic_form(rng):
+    from slmpc.solvers import _qp_kernels as kernels
+
+    for n in (1, 7, 70):
+        M = rng.standard_normal((n, n))
+        P, q, z = M @ M.T, rng.standard_normal(n), rng.standard_normal(n)
+        want = 0.5 * z @ P @ z + q @ z
+        assert kernels.quadratic(P, q, z) == pytest.approx(want, rel=1e-12, abs=1e-12)
+    assert np.isnan(kernels.quadratic(P, q, np.full(n, np.nan)))

@@ -68,6 +68,18 @@ def block_variables(index, segments: int, nu: int) -> tuple[np.ndarray, np.ndarr
     return var.reshape(J, segments * nb), mask.reshape(J, segments * nb)
 
 
+def full_plan(blocks: np.ndarray, n: int, targets: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """A plan in the block layout ``(J, S, nb)`` as the full plan ``(n,)``, ``n = S nu``
+    (what ``LinearProblem.to_full`` gives, flattened; padding dropped).
+
+    ``targets, sources``: ``var[mask]`` and ``mask.ravel()`` of :func:`block_variables`,
+    made once per layout (the iterated step calls this every step).
+    """
+    plan = np.zeros(n)
+    plan[targets] = np.asarray(blocks, dtype=float).reshape(-1)[sources]
+    return plan
+
+
 def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np.ndarray, z0: np.ndarray,
               var: np.ndarray, mask: np.ndarray, iterations: int, box_solver) -> CooperativeResult:
     """Run ``iterations`` cooperative iterations from the plan ``z0``.

@@ -59,7 +59,7 @@ from .._validate import checked_keywords, positive_float, positive_int
 from ..errors import ArgumentTypeError, ShapeError, unknown_option
 from ..problem import LinearProblem, LTVProblem, segment_of_step
 from .base import Capabilities, SolveResult, Solver, Status
-from .cooperative import _STALL, CooperativeResult, block_variables, cooperate
+from .cooperative import _STALL, CooperativeResult, block_variables, cooperate, full_plan
 
 BACKENDS = ("auto", "osqp", "batched", "daqp")
 #: OSQP's infinity; bounds beyond it are clipped
@@ -567,10 +567,7 @@ class QPSolver(Solver):
 
         start, started = frozen.u.reshape(-1), "frozen"
         if warm is not None:
-            # the block plan scattered to the full one (what problem.to_full does), clipped
-            shifted = np.zeros(S * nu)
-            shifted[layout[4]] = np.asarray(warm, dtype=float).reshape(-1)[layout[5]]
-            shifted = np.minimum(np.maximum(shifted, lo), hi)
+            shifted = np.minimum(np.maximum(full_plan(warm, S * nu, layout[4], layout[5]), lo), hi)
             quadratic = _kernels().quadratic if jit else _quadratic
             if math.isfinite(shifted.sum()) and not (quadratic(P[0], q[0], start) <= quadratic(P[0], q[0], shifted)):
                 start, started = shifted, "warm"
