@@ -361,9 +361,17 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     for a in range(ns):
         f[0, a] = x0[a]
     const = 0.0
+    # under a fixed goal a segment's cost depends on its length only: made once per length
+    fixed = not moving_x and u_ref.shape[0] == 1
+    last_L, seg_const = -1, 0.0
     for s in range(S):
         k0, L = first[s], first[s + 1] - first[s]
-        const += _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My[s], lin, e)
+        if fixed and L == last_L:
+            My[s] = My[s - 1]  # lin holds the last segment's still
+        else:
+            seg_const = _segment_cost(Mcum, QPhi, d, Q, R, x_ref, u_ref, k0, L, My[s], lin, e)
+            last_L = L
+        const += seg_const
         for r in range(m):
             acc = lin[r]
             for a in range(ns):
