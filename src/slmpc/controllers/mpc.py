@@ -489,7 +489,7 @@ class MPC:
                 result = None
         if result is None or not result.success:
             return self.step(x, x_goal, t)
-        u = np.clip(result.u0, self.ocp.u_min, self.ocp.u_max)
+        u = np.minimum(np.maximum(result.u0, self.ocp.u_min), self.ocp.u_max)  # np.clip without its dispatch
         if not np.isfinite(u).all():
             return self.step(x, x_goal, t)
         self.last_result = result

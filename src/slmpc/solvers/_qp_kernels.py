@@ -988,15 +988,23 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
             for a in range(nb):
                 if inputs[j, a] >= 0:
                     u[s, inputs[j, a]] = z[s * nb + a]
+    worst, most_iterations, largest_residual = _worst(status, iterations, residual)
+    return (Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded, worst,
+            most_iterations, largest_residual)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _worst(status, iterations, residual):
+    """``(status.max(), iterations.max(), residual.max())`` (NaN kept, as in ``np.max``): the
+    caller needs these three, and a NumPy reduction each costs more than the loop."""
     worst, most_iterations, largest_residual = status[0], iterations[0], residual[0]
-    for j in range(1, J):
+    for j in range(1, status.shape[0]):
         worst = max(worst, status[j])
         most_iterations = max(most_iterations, iterations[j])
         if np.isnan(residual[j]) or residual[j] > largest_residual:  # NaN stays, as in np.max
             if not np.isnan(largest_residual):
                 largest_residual = residual[j]
-    return (Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded, worst,
-            most_iterations, largest_residual)
+    return worst, most_iterations, largest_residual
 
 
 # ----------------------------------------------------------------------------------------
@@ -1201,7 +1209,8 @@ def feedback_blocks(P, L, ok, q_hat, M, x0, x_hat, lo, hi, z0, Ad, Bd, cd, x_ref
     """The split's feedback in one call: the gradient moved to the measured start
     (``q = q_hat + M (x0 - x_hat)``), :func:`box_qp_blocks_prefactored`, and the plan's
     rollout (:func:`rollout_blocks`). Returns ``(z, iterations, status, residual, costs,
-    X)`` with ``X (H + 1, J, ns)``."""
+    X, worst, most_iterations, largest_residual)`` with ``X (H + 1, J, ns)`` and the last
+    three as in :func:`solve_blocks`."""
     J, n = q_hat.shape
     ns = x0.shape[1]
     q = np.empty((J, n))
@@ -1218,4 +1227,5 @@ def feedback_blocks(P, L, ok, q_hat, M, x0, x_hat, lo, hi, z0, Ad, Bd, cd, x_ref
         for a in range(n):
             z[j, a] = min(max(z[j, a], lo[j, a]), hi[j, a])
     costs, X = rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, z.reshape(J, S, nb))
-    return z, iterations, status, residual, costs, X
+    worst, most_iterations, largest_residual = _worst(status, iterations, residual)
+    return z, iterations, status, residual, costs, X, worst, most_iterations, largest_residual

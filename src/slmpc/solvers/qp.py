@@ -850,12 +850,13 @@ class PreparedQP:
         J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
         if self.solver._use_jit():  # the gradient's move, the box QP and the rollout in one call
             m = problem.model
-            z, block_iterations, codes, residual, costs, X = _kernels().feedback_blocks(
+            z, block_iterations, codes, residual, costs, X, worst, most, largest = _kernels().feedback_blocks(
                 self.P, *self.factors, self.q, self.M, x0, self.x_hat, self.lo, self.hi, self.z0, m.Ad, m.Bd, m.cd,
                 problem.x_refs, problem.u_refs, problem.Q, problem.R, problem.Q_f, self.seg, *eps,
                 self.solver.max_iter)
             Ub = z.reshape(J, S, nb)
             cost, x_pred = float(costs.sum()), problem.index.scatter_state(X, problem.nx)
+            outcome = _batched_outcome(block_iterations, codes, S * nb, worst, most)
         else:
             q = self.q + np.einsum("jnb,jb->jn", self.M, x0 - self.x_hat)
             z, block_iterations, codes, residual = box_qp(self.P, q, self.lo, self.hi, self.z0, *eps,
@@ -864,10 +865,11 @@ class PreparedQP:
             from dataclasses import replace
 
             cost, x_pred = replace(problem, x0=x0).predict(Ub)
-        iterations, status, _, message = _batched_outcome(block_iterations, codes, S * nb)
+            outcome, largest = _batched_outcome(block_iterations, codes, S * nb), residual.max()
+        iterations, status, _, message = outcome
         return SolveResult(u=problem.to_full(Ub), cost=cost, status=status, message=message, iterations=iterations,
                            solve_time=time.perf_counter() - t0, x_pred=x_pred, blocks=Ub,
-                           info={"backend": "prepared", "residual": float(residual.max())})
+                           info={"backend": "prepared", "residual": float(largest)})
 
 
 def prepare_feedback(problem: LinearProblem, warm, solver: QPSolver) -> PreparedQP:
