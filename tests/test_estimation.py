@@ -489,3 +489,95 @@ def test_offset_free_target_from_the_cached_sensitivity_is_the_models_equilibriu
             x_e, u_e = model.equilibrium(x_goal, d)
             np.testing.assert_allclose(u_t, np.clip(u_e, ocp.u_min, ocp.u_max), atol=1e-12)
             np.testing.assert_allclose(x_t, x_e, atol=1e-12)
+
+
+# -- the steady-state filter (gain="steady") ---------------------------------------------------
+@pytest.mark.parametrize("disturbance", ["none", "input"])
+def test_steady_filter_runs_the_riccati_gain(disturbance):
+    """Its constant gain is the Kalman gain of the filter's DARE at ``x_ref`` (scipy's
+    solution), from the first step on."""
+    model = LinearArm()
+    est = KalmanEstimator(model, 0.05, measured="position", disturbance=disturbance, noise=[1e-2, 2e-2],
+                          process_noise=0.5, disturbance_rate=0.3, gain="steady")
+    Phi, _ = est.discrete_model(np.zeros(4), np.zeros(2))
+    P = sla.solve_discrete_are(Phi.T, est.C.T, est.W, est.V)
+    K_ss = P @ est.C.T @ np.linalg.inv(est.C @ P @ est.C.T + est.V)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        est.update(rng.normal(0, 1e-2, 2), None if k == 0 else np.zeros(2))
+        np.testing.assert_allclose(est.gain, K_ss, rtol=1e-9, atol=1e-12)
+    # and the time-varying filter converges to the same gain
+    tv = KalmanEstimator(model, 0.05, measured="position", disturbance=disturbance, noise=[1e-2, 2e-2],
+                         process_noise=0.5, disturbance_rate=0.3)
+    for _ in range(600):
+        tv.update(rng.normal(0, 1e-2, 2), np.zeros(2))
+    np.testing.assert_allclose(tv.gain, est.gain, rtol=1e-6, atol=1e-10)
+
+
+def test_steady_filter_compiled_equals_numpy_and_predicts_by_implicit_euler(rng):
+    """The compiled step against its NumPy twin over a run with a torque on the plant, and
+    one step against ``x + (I - dt A)^-1 dt f`` written out."""
+    model = inner_pd_arm()
+    fast, slow = (KalmanEstimator(model, 0.02, gain="steady", disturbance_rate=3.0, jit=jit) for jit in (True, False))
+    goal = model.goal_state([0.3, 0.2])
+    plant = Plant(model, goal, disturbance=lambda t, x: np.array([0.5, -0.3]))
+    u = model.equilibrium_input(goal)
+    ds = []
+    for k in range(400):
+        y = plant.x[:2] + 1e-3 * rng.standard_normal(2)
+        a, b = fast.update(y, None if k == 0 else u), slow.update(y, None if k == 0 else u)
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.d, b.d, rtol=0, atol=1e-10)
+        ds.append(a.d)
+        plant.step(u, 0.02)
+    np.testing.assert_allclose(np.mean(ds[-100:], axis=0), [0.5, -0.3], atol=0.03)  # it found the torque
+    z = fast.z.copy()
+    A, B, c, F = fast.linearized(z[:4], u)
+    f = A @ z[:4] + B @ u + c + F @ z[4:]
+    want = z[:4] + np.linalg.solve(np.eye(4) - 0.02 * A, 0.02 * f)
+    from slmpc.estimation import _kalman_kernels as kernels
+
+    got = np.empty(4)
+    assert kernels.implicit_euler_step(A, B, c, np.ascontiguousarray(F), u, 0.02, z, got)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+
+
+def test_steady_filter_holds_an_equilibrium_still():
+    """An equilibrium under a joint force is a fixed point of its prediction (what makes MPC
+    with it offset-free): the predicted state does not move."""
+    model = inner_pd_arm()
+    from slmpc.estimation import _kalman_kernels as kernels
+
+    d = np.array([0.4, -0.2])
+    x_eq, u_eq = model.equilibrium(model.goal_state([0.3, 0.2]), d)
+    est = KalmanEstimator(model, 0.02, gain="steady")
+    A, B, c, F = est.linearized(x_eq, u_eq)
+    out = np.empty(4)
+    assert kernels.implicit_euler_step(A, B, c, np.ascontiguousarray(F), u_eq, 0.02, np.concatenate([x_eq, d]), out)
+    np.testing.assert_allclose(out, x_eq, atol=1e-12)
+
+
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state"])
+def test_steady_filter_leaves_no_offset_under_constant_disturbance_and_model_error(linearization):
+    # a constant gain has no large start covariance to learn the disturbance fast: a
+    # faster drift rate than the default (1) gives it the speed (1: 2e-3 rad at 8 s)
+    est = KalmanEstimator(inner_pd_arm(), 0.02, gain="steady", disturbance_rate=3.0)
+    free = _mismatched_run(linearization, "qp", est, 8.0)
+    err = free.position_error()
+    assert err[-1] < 5e-4
+    assert err[-1] < 0.5 * err[int(5.0 / 0.02)]
+    assert free.summary()["fallback_steps"] == 0
+
+
+def test_steady_filter_options_are_checked():
+    model = inner_pd_arm()
+    with pytest.raises(ParameterError, match="jump_threshold=0.99 needs gain='kalman'"):
+        KalmanEstimator(model, 0.02, gain="steady", jump_threshold=0.99)
+    with pytest.raises(ParameterError, match="jump_threshold must be a probability"):
+        KalmanEstimator(model, 0.02, gain="steady", jump_threshold="sometimes")
+    with pytest.raises(slmpc.errors.UnknownOptionError, match="did you mean 'steady'"):
+        KalmanEstimator(model, 0.02, gain="stedy")
+    assert KalmanEstimator(model, 0.02).jump_threshold == 0.999
+    assert KalmanEstimator(model, 0.02, gain="steady").jump_threshold is None
+    spec = config.build(_cfg(sensor={"measured": "position"}, estimator={"gain": "steady"}))
+    assert spec.controller.estimator.steady

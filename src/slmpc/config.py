@@ -28,8 +28,8 @@ A config has the tables
   revolution), ``delay`` (steps), ``seed``;
 - ``[estimator]`` (optional): offset-free MPC, ``type = "kalman" | "none"``,
   ``disturbance = "input" | "none"``, ``noise`` (default the sensor's),
-  ``process_noise``, ``disturbance_rate``, ``d_max``, ``linearization``
-  (:class:`slmpc.estimation.KalmanEstimator`; it measures what ``[sensor]`` measures,
+  ``process_noise``, ``disturbance_rate``, ``d_max``, ``linearization``,
+  ``gain = "kalman" | "steady"`` (:class:`slmpc.estimation.KalmanEstimator`; it measures what ``[sensor]`` measures,
   with its delay);
 - ``[tune]``, ``[sweep]`` (optional): read by ``slmpc tune`` and ``slmpc sweep``
   (:mod:`slmpc.tuning`), ignored by a run.
@@ -77,7 +77,8 @@ PLANT_KEYS = {"engine", "substeps", "disturbance"}
 SENSOR_KEYS = {"measured", "noise", "resolution", "delay", "seed"}
 #: [estimator]: offset-free MPC (slmpc.estimation.KalmanEstimator); the sensor's
 #: measured, noise and delay are the estimator's too unless set here
-ESTIMATOR_KEYS = {"type", "disturbance", "noise", "process_noise", "disturbance_rate", "d_max", "linearization"}
+ESTIMATOR_KEYS = {"type", "disturbance", "noise", "process_noise", "disturbance_rate", "d_max", "linearization",
+                  "gain"}
 #: [disturbance]: a time-varying external joint torque on the plant
 DISTURBANCE_KEYS = {"type", "value", "time", "frequency", "offset"}
 ENGINES = ("slmpc", "mujoco")

@@ -226,12 +226,15 @@ class _FixedEstimate:
 NO_FILTER = "no filter: true state, fixed d"
 #: the per-joint filters on Coupled Torque's own blocks (``CoupledTorqueKalman``)
 PER_JOINT = "offset-free, per-joint filters"
+#: the steady-state filter (``KalmanEstimator(gain="steady")``: a constant gain, no covariance)
+STEADY = "offset-free, steady gain"
 #: the variants of the overhead sections: name -> estimator for (model, dt)
 OVERHEAD_VARIANTS = {
     "without estimator": lambda model, dt: None,
     "offset-free": lambda model, dt: KalmanEstimator(model, dt),
     "offset-free, NumPy filter": lambda model, dt: KalmanEstimator(model, dt, jit=False),
     PER_JOINT: lambda model, dt: CoupledTorqueKalman(model, dt),
+    STEADY: lambda model, dt: KalmanEstimator(model, dt, gain="steady", disturbance_rate=3.0),
     NO_FILTER: lambda model, dt: _FixedEstimate(model, dt, np.full(model.n, 0.05)),
 }
 
@@ -300,7 +303,9 @@ def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int
 
     Variants (``OVERHEAD_VARIANTS``): without an estimator (the full state measured);
     offset-free with the compiled filter (the default) and with its NumPy twin
-    (``jit=False``, the filter before it was compiled); and ``NO_FILTER``, the true
+    (``jit=False``, the filter before it was compiled); ``PER_JOINT``, the filters on
+    Coupled Torque's own blocks; ``STEADY``, the steady-state filter (a constant gain and
+    a linearly implicit Euler prediction); and ``NO_FILTER``, the true
     state and a constant ``d`` with no filter, whose excess over the plain step is the
     controller's own share of offset-free MPC (the target under ``d`` and ``F d`` in the
     prediction). ``filter_in_step_ms``: the filter's ``update`` inside the closed loop,
@@ -324,7 +329,7 @@ def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int
         stats[name] = {"median": median, "p99": float(np.percentile(v, 99)), "ratio_median": median / base,
                        "added_percent": 100 * (median / base - 1), "final_error": final_error[name],
                        **events.get(name, {})}
-    filters = ("offset-free", "offset-free, NumPy filter", PER_JOINT)
+    filters = ("offset-free", "offset-free, NumPy filter", PER_JOINT, STEADY)
     filter_times: dict = {}
     _overhead_runs(model, goal, x0, {k: OVERHEAD_VARIANTS[k](model, DT) for k in filters}, steps,
                    coupling_iterations, {k: [] for k in filters}, filter_times)

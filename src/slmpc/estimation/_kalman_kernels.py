@@ -418,3 +418,95 @@ def block_kalman_step(Ad, Bd, cd, A, B, F, u, dt, b, predict, holds_d, states, i
             if i >= 0:
                 x_out[i] = z[j, a]
     return jumps if finite else -1
+
+
+# ----------------------------------------------------------------------------------------
+# the steady-state filter
+@njit(cache=True)
+def implicit_euler_step(A, B, c, F, u, dt, z, out):
+    """The mean's step of the steady-state filter: ``x+ = x + (I - dt A)^-1 dt f`` with
+    ``f = A x + B u + c + F d`` at ``z = [x, d]`` (the linearly implicit Euler step of the
+    linearization, exact in ``f`` at ``x``; ``d`` held). Written into ``out[:nx]``;
+    False when ``I - dt A`` is singular.
+
+    An equilibrium (``f = 0``) is a fixed point, as it is for the exact exponential, so
+    the steady state the filter settles at is the model's own; the step is A-stable, so
+    a stiff model (a chain under a stiff joint PD) stays stable at any ``dt``.
+    """
+    nx = A.shape[0]
+    nd = F.shape[1]
+    M = np.empty((nx, nx))
+    r = np.empty(nx)
+    for i in range(nx):
+        acc = c[i]
+        for j in range(nx):
+            acc += A[i, j] * z[j]
+            M[i, j] = -dt * A[i, j]
+        M[i, i] += 1.0
+        for j in range(B.shape[1]):
+            acc += B[i, j] * u[j]
+        for j in range(nd):
+            acc += F[i, j] * z[nx + j]
+        r[i] = dt * acc
+    # Gaussian elimination with partial pivoting on M delta = r
+    for k in range(nx):
+        p = k
+        for i in range(k + 1, nx):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if not abs(M[p, k]) > 0.0:
+            return False
+        if p != k:
+            for j in range(nx):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            r[k], r[p] = r[p], r[k]
+        for i in range(k + 1, nx):
+            f = M[i, k] / M[k, k]
+            if f != 0.0:
+                for j in range(k + 1, nx):
+                    M[i, j] -= f * M[k, j]
+                r[i] -= f * r[k]
+    for i in range(nx - 1, -1, -1):
+        acc = r[i]
+        for j in range(i + 1, nx):
+            acc -= M[i, j] * out[j]
+        out[i] = acc / M[i, i]
+    for i in range(nx):
+        out[i] += z[i]
+    return True
+
+
+@njit(cache=True)
+def steady_step(A, B, c, F, u, dt, predict, z, gain, measured, y, d_max):
+    """One step of the steady-state filter, in place: the mean predicted by
+    :func:`implicit_euler_step` (when ``predict``), corrected by the constant ``gain``
+    (``(nz, ny)``) with the innovation ``y - z[measured]``, the disturbance kept inside
+    ``+-d_max``. Returns False (``z`` unchanged) when the step is singular or its result
+    is not finite."""
+    nz, nd = z.shape[0], d_max.shape[0]
+    nx = nz - nd
+    ny = measured.shape[0]
+    zn = np.empty(nz)
+    if predict:
+        if not implicit_euler_step(A, B, c, F, u, dt, z, zn):
+            return False
+    else:
+        zn[:nx] = z[:nx]
+    for j in range(nd):
+        zn[nx + j] = z[nx + j]
+    nu = np.empty(ny)
+    for a in range(ny):
+        nu[a] = y[a] - zn[measured[a]]
+    finite = True
+    for i in range(nz):
+        acc = zn[i]
+        for a in range(ny):
+            acc += gain[i, a] * nu[a]
+        zn[i] = acc
+        finite = finite and np.isfinite(acc)
+    if not finite:
+        return False
+    for j in range(nd):
+        zn[nx + j] = min(max(zn[nx + j], -d_max[j]), d_max[j])
+    z[:] = zn
+    return True

@@ -38,6 +38,8 @@ the 7-joint chain under a Coupled-Torque QP step of 0.30 ms the filter's update 
 0.05 ms inside the control loop, against 0.16 ms for the NumPy step
 (``benchmarks/bench_offset_free.py``, section ``overhead``). ``jit=False`` runs the
 NumPy step, the independent implementation the compiled one is tested against.
+``gain="steady"`` keeps a constant gain (the steady-state Kalman gain at ``x_ref``) and
+predicts the mean by one linearly implicit Euler step: no covariance, no exponential.
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ from ..models.base import Model
 MEASURED = ("position", "state")
 DISTURBANCES = ("input", "none")
 LINEARIZATIONS = ("fixed_state", "taylor")
+GAINS = ("kalman", "steady")
+#: ``jump_threshold``'s default: the change test under the Kalman gain, none under the steady one
+AUTO = "auto"
+#: the change test's level under ``jump_threshold="auto"`` and the Kalman gain
+DEFAULT_JUMP_THRESHOLD = 0.999
 #: innovations whose mean the windowed jump test looks at
 JUMP_WINDOW = 5
 #: floor of the measurement noise's standard deviation (a noise of 0 would make the
@@ -139,9 +146,23 @@ class KalmanEstimator:
     x_ref : (nx,) array, optional
         Where the detectability check is made; default the model's rest state at
         zero angles.
-    jump_threshold : float or None
-        Change detection: when the normalized innovation squared exceeds the
-        ``jump_threshold`` quantile of its chi-square distribution (default 0.999) on
+    gain : str
+        ``"kalman"`` (default): the Kalman gain of the covariance propagated every step
+        (the linearization at each estimate). ``"steady"``: the steady-state Kalman gain
+        of the linearization at ``x_ref``, from its discrete algebraic Riccati equation
+        (made once), and the mean predicted by one linearly implicit Euler step of the
+        linearization at the estimate (``x+ = x + (I - dt A)^-1 dt f``: the model's
+        equilibria are its fixed points, so the filter settles where the exact one does
+        and MPC stays offset-free; A-stable for a stiff model): no covariance and no
+        matrix exponential per step, the cheapest filter. Its gain is the Kalman gain only
+        near ``x_ref``; it has no change test, and no large start covariance either, so it
+        learns a disturbance at the pace of its steady gain: raise ``disturbance_rate``
+        (3 settles the two-link arm's constant torque within a few seconds) for speed.
+    jump_threshold : float, None or "auto"
+        ``"auto"`` (default): 0.999 under ``gain="kalman"``, none under ``gain="steady"``
+        (the test restarts the disturbance's covariance, which a constant gain does not
+        carry; a value there is a ``ParameterError``). Change detection: when the normalized innovation squared exceeds the
+        ``jump_threshold`` quantile of its chi-square distribution on
         two steps in a row, or the mean of the last five innovations does (a slow jump:
         a released arm starting to move), the disturbance has jumped (a contact begins
         or ends, a payload is picked up): its estimate restarts from zero with its
@@ -162,12 +183,12 @@ class KalmanEstimator:
     @checked_keywords
     def __init__(self, model: Model, dt: float, measured="position", disturbance: str = "input", noise=1e-3,
                  process_noise: float = 1.0, disturbance_rate: float = 1.0, d_max=None, delay: int = 0,
-                 linearization: str = "fixed_state", x_ref=None, jump_threshold: float | None = 0.999,
-                 jit: bool = True):
+                 linearization: str = "fixed_state", x_ref=None, jump_threshold: float | str | None = AUTO,
+                 jit: bool = True, gain: str = "kalman"):
         if not isinstance(model, Model):
             raise ArgumentTypeError(f"model must be an slmpc Model, got {type(model).__name__}")
         for label, value, choices in (("disturbance", disturbance, DISTURBANCES),
-                                      ("linearization", linearization, LINEARIZATIONS)):
+                                      ("linearization", linearization, LINEARIZATIONS), ("gain", gain, GAINS)):
             if not isinstance(value, str) or value not in choices:
                 raise unknown_option(f"estimator {label}", value, choices)
         if not isinstance(jit, (bool, np.bool_)):
@@ -193,8 +214,18 @@ class KalmanEstimator:
         self.C = np.zeros((self.ny, nx + self.nd))
         self.C[np.arange(self.ny), self.measured_indices] = 1.0
         self.V = np.diag(np.maximum(self.noise, NOISE_FLOOR) ** 2)
-        if jump_threshold is not None and not 0.0 < float(jump_threshold) < 1.0:
-            raise ParameterError(f"jump_threshold must be a probability in (0, 1) or None, got {jump_threshold!r}")
+        self.steady = gain == "steady"
+        if isinstance(jump_threshold, str) and jump_threshold == AUTO:
+            jump_threshold = None if self.steady else DEFAULT_JUMP_THRESHOLD
+        elif jump_threshold is not None:
+            if isinstance(jump_threshold, (str, bool)) or not isinstance(jump_threshold, (int, float, np.floating)) \
+                    or not 0.0 < float(jump_threshold) < 1.0:
+                raise ParameterError(f"jump_threshold must be a probability in (0, 1), None or 'auto', got "
+                                     f"{jump_threshold!r}")
+            if self.steady:
+                raise ParameterError(f"jump_threshold={jump_threshold!r} needs gain='kalman': the change test "
+                                     "restarts the disturbance's covariance, and the steady gain carries none (use "
+                                     "jump_threshold=None)")
         from scipy.stats import chi2
 
         self.jump_threshold = jump_threshold
@@ -202,6 +233,7 @@ class KalmanEstimator:
         self._nis_limit = math.inf if jump_threshold is None else float(chi2.ppf(jump_threshold, self.ny))
         self.W = self._process_covariance()
         self.check_detectable(x_ref)
+        self._steady = self._steady_gain(x_ref) if self.steady else None
         self.reset()
 
     # -- set-up ----------------------------------------------------------------------------
@@ -267,6 +299,25 @@ class KalmanEstimator:
         with np.errstate(invalid="ignore"):
             reach = np.abs(authority) @ np.where(np.isfinite(width), width, np.inf)
         return np.where(np.isfinite(reach) & (reach > 0), reach, np.inf)
+
+    def _steady_gain(self, x_ref) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, P)``: the steady-state Kalman gain and the corrected covariance of the
+        linearization at ``x_ref`` (its equilibrium input held), from the filter's discrete
+        algebraic Riccati equation ``P- = Phi (P- - P- C'(C P- C' + V)^-1 C P-) Phi' + W``."""
+        import scipy.linalg
+
+        Phi, _ = self.discrete_model(x_ref, self.model.equilibrium_input(x_ref))
+        try:
+            with np.errstate(all="raise"):
+                prior = scipy.linalg.solve_discrete_are(Phi.T, self.C.T, self.W, self.V)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            raise ParameterError(f"gain='steady': the filter's Riccati equation at x_ref has no stabilizing "
+                                 f"solution ({exc}); give process_noise and disturbance_rate > 0, or use "
+                                 "gain='kalman'") from None
+        S = self.C @ prior @ self.C.T + self.V
+        K = np.linalg.solve(S, self.C @ prior).T  # P- C' S^-1 (S and P- symmetric)
+        P = prior - K @ S @ K.T
+        return np.ascontiguousarray(K), 0.5 * (P + P.T)
 
     # -- the linearized augmented model ----------------------------------------------------
     def linearized(self, x: np.ndarray, u: np.ndarray, factorization=None):
@@ -368,6 +419,8 @@ class KalmanEstimator:
         self.P = np.diag(p0)
         self.gain = np.zeros((nx + self.nd, self.ny))
         self._P0_dd = p0[nx:].copy()
+        if self._steady is not None:  # the constant gain and its covariance from the start
+            self.gain, self.P = self._steady[0].copy(), self._steady[1].copy()
 
     def update(self, y, u_applied, factorization=None) -> Estimate:
         """One step: predict over the last ``dt`` with the input applied, correct with ``y``.
@@ -400,7 +453,9 @@ class KalmanEstimator:
             if predict and factorization is not None and self.delay == 0 \
                     and np.asarray(factorization[0]).tobytes() == self._state_key:
                 known = factorization[1]  # the controller's, at the estimate
-            if self.jit:
+            if self.steady:
+                self._step_steady(y, u, known)
+            elif self.jit:
                 self._step_compiled(y, u, known)
             else:
                 if predict:
@@ -431,6 +486,35 @@ class KalmanEstimator:
             raise np.linalg.LinAlgError("the Kalman filter's innovation covariance is not positive definite "
                                         "(a non-finite covariance): reset() the estimator")
         self.jumps += code == kernels.JUMPED
+
+    def _step_steady(self, y: np.ndarray, u: np.ndarray | None, factorization) -> None:
+        """The steady-state filter's step (``gain="steady"``): compiled, or in NumPy
+        with ``jit=False`` (the second implementation the tests compare it with)."""
+        nx = self.model.nx
+        predict = u is not None
+        if predict:
+            A, B, c, F = map(np.ascontiguousarray, self.linearized(self.z[:nx], u, factorization))
+        else:
+            A, B, c, F, u = NO_MODEL
+        if self.jit:
+            ok = _kernels().steady_step(A, B, c, F, u, self.dt, predict, self.z, self.gain, self.measured_indices, y,
+                                        self.d_max)
+        else:
+            z = self.z.copy()
+            if predict:
+                f = A @ z[:nx] + B @ u + c + F @ z[nx:]
+                try:
+                    z[:nx] += np.linalg.solve(np.eye(nx) - self.dt * A, self.dt * f)
+                except np.linalg.LinAlgError:
+                    z[:] = np.nan
+            z += self.gain @ (y - z[self.measured_indices])
+            z[nx:] = np.clip(z[nx:], -self.d_max, self.d_max)
+            ok = bool(np.all(np.isfinite(z)))
+            if ok:
+                self.z[:] = z
+        if not ok:
+            raise np.linalg.LinAlgError("the steady-state filter's step is singular or not finite: reset() the "
+                                        "estimator")
 
     def _predict(self, u: np.ndarray, factorization=None) -> None:
         Phi, cst = self.discrete_model(self.z[: self.model.nx], u, factorization)
