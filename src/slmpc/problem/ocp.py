@@ -294,7 +294,8 @@ class OCP:
         linear = data.sensitivity[1]
         if linear is not None:  # the equilibrium is linear in d: no solve per step
             u_0, S = linear
-            u_t = np.clip(u_0 + S @ disturbance, data.sensitivity[2], data.sensitivity[3])
+            # np.clip's semantics (lo <= hi here) without its dispatch, which costs more than the rest
+            u_t = np.minimum(np.maximum(u_0 + S @ disturbance, data.sensitivity[2]), data.sensitivity[3])
             if not math.isfinite(u_t.sum()):  # a finite sum: finite entries
                 require_finite("the model's equilibrium under the disturbance", u_target=u_t)
             return np.asarray(x_goal, dtype=float), u_t
