@@ -75,9 +75,10 @@ def test_filter_finds_a_constant_joint_torque_from_angles_alone():
     assert np.all(np.abs(e.x - plant.x)[:2] < 5e-3)
 
 
-def test_delayed_measurements_are_predicted_forward():
+@pytest.mark.parametrize("gain", ["kalman", "steady"])
+def test_delayed_measurements_are_predicted_forward(gain):
     model = inner_pd_arm()
-    est0, est3 = KalmanEstimator(model, 0.02), KalmanEstimator(model, 0.02, delay=3)
+    est0, est3 = KalmanEstimator(model, 0.02, gain=gain), KalmanEstimator(model, 0.02, delay=3, gain=gain)
     plant = Plant(model, model.goal_state([0.0, 0.0]))
     history = [plant.x.copy()]
     u = np.array([0.4, -0.2])
