@@ -161,14 +161,15 @@ class KalmanEstimator:
     jump_threshold : float, None or "auto"
         ``"auto"`` (default): 0.999 under ``gain="kalman"``, none under ``gain="steady"``
         (the test restarts the disturbance's covariance, which a constant gain does not
-        carry; a value there is a ``ParameterError``). Change detection: when the normalized innovation squared exceeds the
-        ``jump_threshold`` quantile of its chi-square distribution on
-        two steps in a row, or the mean of the last five innovations does (a slow jump:
-        a released arm starting to move), the disturbance has jumped (a contact begins
-        or ends, a payload is picked up): its estimate restarts from zero with its
-        initial covariance, so it follows within a few steps instead of at the slow
-        random-walk rate, and a force that held an arm against an obstacle does not
-        fling it past the goal once the obstacle is gone; ``None`` turns this off.
+        carry; a value there is a ``ParameterError``). Change detection: when the
+        normalized innovation squared exceeds the ``jump_threshold`` quantile of its
+        chi-square distribution on two steps in a row, or the mean of the last five
+        innovations does (a slow jump: a released arm starting to move), the disturbance
+        has jumped (a contact begins or ends, a payload is picked up): its estimate
+        restarts from zero with its initial covariance, so it follows within a few steps
+        instead of at the slow random-walk rate, and a force that held an arm against an
+        obstacle does not fling it past the goal once the obstacle is gone; ``None``
+        turns this off.
     jit : bool
         Run each step as one compiled kernel (``True``, the default:
         ``slmpc.estimation._kalman_kernels``), or in NumPy (``False``: slower, the

@@ -630,9 +630,9 @@ class QPSolver(Solver):
                 warm = np.asarray(warm, dtype=float)
             except (TypeError, ValueError):
                 raise ArgumentTypeError(f"warm must be an array of numbers, got {type(warm).__name__}") from None
-            if math.isfinite(warm.sum()):  # a finite sum: finite entries (NaN and inf propagate)
-                return warm.reshape(J, S * nb), False
-            if np.isfinite(warm).all():  # the sum overflowed
+            # a finite sum means finite entries (NaN and inf propagate); only a sum that is
+            # not finite needs the entries tested (an overflow, or a bad warm start)
+            if math.isfinite(warm.sum()) or np.isfinite(warm).all():
                 return warm.reshape(J, S * nb), False
         return np.tile(problem.u_ref, (1, S)), True
 
