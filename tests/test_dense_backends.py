@@ -330,13 +330,17 @@ def kernel_loop_flops(problem) -> int:
                     flops += 2 * (m - r)  # M_{i+1}[r, r:]
             flops += ns * ns * m * 2 + ns * nb  # Phi_{i+1}
             flops += ns * 2 * ns  # d_{i+1}
+        fixed = problem.x_refs.shape[1] == 1 and problem.u_refs.shape[1] == 1
+        last = -1
         for L in lengths:  # forward
-            flops += 2 * nb * nb  # L R
-            for _k in range(int(L)):
-                flops += ns  # e
-                flops += m * (2 * ns + 1)  # lin
-                flops += ns * (2 * ns + 2)  # e' Q e
-                flops += nb * (2 * nb + 3)  # R u_ref, lin, const
+            if not (fixed and L == last):  # under a fixed goal, once per run of equal lengths
+                flops += 2 * nb * nb  # L R
+                for _k in range(int(L)):
+                    flops += ns  # e
+                    flops += m * (2 * ns + 1)  # lin
+                    flops += ns * (2 * ns + 2)  # e' Q e
+                    flops += nb * (2 * nb + 3)  # R u_ref, lin, const
+            last = L
             flops += 1  # the segment's constant into the total
             flops += m * 2 * ns  # My t + lin
             flops += 3 * ns  # t'(My t + 2 lin)

@@ -11,7 +11,9 @@ block (``m = ns + nb``, ``L`` the segments' lengths, ``Lmax`` the longest, ``n =
   ``M_{i+1} = M_i + Phi_i' Q Phi_i`` (``ns m (m + 1)``), ``Phi_{i+1} = A Phi_i + [0, B]``
   and ``d_{i+1} = A d_i + c`` (``2 ns^2 m + ns nb + 2 ns^2``);
 - forward, per segment: ``M_L + L R`` (``2 nb^2``); per step of it the linear term and
-  the constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``), then the
+  the constant (``ns + m (2 ns + 1) + 2 ns^2 + 2 ns + 2 nb^2 + 3 nb``), under a fixed
+  goal only for a segment whose length differs from the one before (the kernel keeps
+  the last segment's cost for a run of equal lengths); then the
   segment's constant into the total (``1``); ``My t + lin``
   (``2 ns m``), ``t'(My t + 2 lin)`` (``3 ns``) and the free response's next state
   (``2 ns^2``); then the terminal cost (``ns + 2 ns^2 + 2 ns``);
@@ -62,7 +64,10 @@ def condensing_flops(problem) -> int:
     m = ns + nb
     setup = int(lengths.max()) * (2 * ns * ns * m + ns * m * (m + 1) + 2 * ns * ns * m + ns * nb + 2 * ns * ns)
     per_step = ns + m * (2 * ns + 1) + 2 * ns * ns + 2 * ns + 2 * nb * nb + 3 * nb
-    forward = sum(2 * nb * nb + int(L) * per_step + 1 + 2 * ns * m + 3 * ns + 2 * ns * ns for L in lengths)
+    fixed = problem.x_refs.shape[1] == 1 and problem.u_refs.shape[1] == 1
+    made = [not (fixed and s > 0 and lengths[s] == lengths[s - 1]) for s in range(S)]
+    forward = sum((2 * nb * nb + int(L) * per_step if new else 0) + 1 + 2 * ns * m + 3 * ns + 2 * ns * ns
+                  for L, new in zip(lengths, made))
     terminal = ns + 2 * ns * ns + 2 * ns
     backward = S * (2 * ns * ns * m + 2 * nb * ns * m + nb * nb + nb * (2 * ns + 1) + 2 * ns * ns + 2 * ns**3
                     + ns * (ns - 1))
