@@ -63,7 +63,7 @@ def test_offset_free_overhead_section_times_every_filter():
     out = offset_free.measure_overhead(steps=offset_free.OVERHEAD_BLOCK * 3 + 20, rounds=1)
     for name in offset_free.OVERHEAD_VARIANTS:
         assert out[name]["median"] > 0 and np.isfinite(out[name]["final_error"])
-    for name in ("offset-free", offset_free.PER_JOINT):
+    for name in ("offset-free", offset_free.PER_JOINT, offset_free.STEADY):
         v = out[name]
         assert v["filter_in_step_ms"] > 0
         assert v["estimator_percent"] == pytest.approx(v["filter_share_percent"] + out["controller_share_percent"])

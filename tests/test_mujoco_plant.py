@@ -152,3 +152,27 @@ def test_other_integrators_track_rk4(integrator):
         b = other.step(np.zeros(2), 0.01)
     assert np.abs(a - b).max() < 5e-2       # first-order methods, 0.5 ms steps, 0.2 s
     assert np.abs(a - b).max() > 0          # and they are different methods
+
+
+def test_steady_gain_filter_holds_the_panda_with_a_wrong_model():
+    """Offset-free MPC with the steady-state filter on the Panda in MuJoCo whose links are
+    15 % heavier than the controller's model, angles with 1e-3 rad noise: the issue's
+    final error (< 5e-3 rad) and jitter at rest (< 2e-3 rad RMS)."""
+    pytest.importorskip("pinocchio")
+    from slmpc.bench.offset_free import _outcome
+    from slmpc.estimation import KalmanEstimator
+    from slmpc.plants import mujoco_plant
+    from slmpc.simulation import Sensor
+
+    model = slmpc.robots.inner_pd(slmpc.robots.load("panda"), kp=20.0, kd=6.0)
+    heavy = slmpc.robots.inner_pd(slmpc.robots.load("panda", mass_scale=1.15), kp=20.0, kd=6.0,
+                                  gravity_compensation=model.arm)
+    x0 = model.goal_state([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    goal = model.goal_state([0.5, -0.3, 0.3, -1.8, 0.4, 1.9, 0.3])
+    ctrl = slmpc.MPC(model, linearization="fixed_state", solver="qp", dt=0.02, horizon=25, segments=5,
+                     Q=[100.0] * 7 + [10.0] * 7, R=0.01,
+                     estimator=KalmanEstimator(model, 0.02, gain="steady", disturbance_rate=3.0))
+    plant = mujoco_plant(heavy, x0)
+    res = slmpc.simulate(plant, ctrl, x0, goal, 6.0, sensor=Sensor(heavy, measured="position", noise=1e-3, seed=0))
+    out = _outcome(res)
+    assert out["final_error"] < 5e-3 and out["jitter_rms"] < 2e-3 and out["fallbacks"] == 0
