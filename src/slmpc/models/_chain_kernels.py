@@ -26,6 +26,19 @@ def _suffix_sums(X, out):
 
 
 @njit(cache=True)
+def _gravity_torque(gravity, mu, th):
+    """The joints' gravity torques ``g (n,)`` at the absolute angles ``th``: suffix sums
+    of ``gravity mu_a cos(th_a)`` from the tip down."""
+    n = th.shape[0]
+    g = np.empty(n)
+    acc = 0.0
+    for a in range(n - 1, -1, -1):
+        acc += gravity * mu[a] * np.cos(th[a])
+        g[a] = acc
+    return g
+
+
+@njit(cache=True)
 def _chain_matrices(M, mu, inertia, friction, gravity, q, qd):
     """``(D, C + F_v, g)`` at ``x = [q, q']``."""
     n = q.shape[0]
@@ -43,11 +56,7 @@ def _chain_matrices(M, mu, inertia, friction, gravity, q, qd):
     C = np.empty((n, n))
     _suffix_sums(Dth, D)
     _suffix_sums(Cth, C)
-    g = np.empty(n)
-    acc = 0.0
-    for a in range(n - 1, -1, -1):
-        acc += gravity * mu[a] * np.cos(th[a])
-        g[a] = acc
+    g = _gravity_torque(gravity, mu, th)
     for a in range(n):
         C[a, a] += friction[a]
     return D, C, g

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chain_kernels import _cholesky_solve_columns, _suffix_sums
+from ._chain_kernels import _cholesky_solve_columns, _gravity_torque, _suffix_sums
 
 
 @njit(cache=True)
@@ -60,11 +60,7 @@ def chain_taylor(M, mu, inertia, friction, gravity, q, qd, u, kp, kd, compensate
             acc += Sth[a, b] * w[b] * w[b]
         h[a] = acc
     tau = np.empty(n)
-    g = np.empty(n)
-    acc = 0.0
-    for a in range(n - 1, -1, -1):
-        acc += gravity * mu[a] * np.cos(th[a])
-        g[a] = acc
+    g = _gravity_torque(gravity, mu, th)
     for a in range(n):
         if pd:
             tau[a] = kp[a] * (u[a] - q[a]) - kd[a] * qd[a] + (g[a] if compensate else 0.0)

@@ -544,7 +544,17 @@ def _cholesky_solve(M, rhs, idx, m, L, y):
             else:
                 L[a, b] = acc / L[b, b]
     for a in range(m):
-        acc = rhs[idx[a]]
+        y[a] = rhs[idx[a]]
+    _substitute(L, m, y)
+    return True
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _substitute(L, m, y):
+    """``y[:m] <- (L L')^-1 y[:m]`` in place: the two triangular solves with the lower
+    Cholesky factor ``L``."""
+    for a in range(m):
+        acc = y[a]
         for col in range(a):
             acc -= L[a, col] * y[col]
         y[a] = acc / L[a, a]
@@ -553,7 +563,15 @@ def _cholesky_solve(M, rhs, idx, m, L, y):
         for col in range(a + 1, m):
             acc -= L[col, a] * y[col]
         y[a] = acc / L[a, a]
-    return True
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _box_workspace(J, n):
+    """The per-call buffers of the batched box QPs: ``iterations, status, residual``
+    (``(J,)``) and one block's scratch ``g, d, zt, y`` (``(n,)``), ``L (n, n)`` and
+    ``free (n,)``."""
+    return (np.zeros(J, dtype=np.int64), np.zeros(J, dtype=np.int64), np.zeros(J), np.empty(n), np.empty(n),
+            np.empty(n), np.empty(n), np.empty((n, n)), np.empty(n, dtype=np.int64))
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -837,12 +855,7 @@ def box_qp_blocks(P, q, lo, hi, z0, eps_abs, eps_rel, max_iter):
     """
     J, n = q.shape
     z = z0.copy()
-    iterations = np.zeros(J, dtype=np.int64)
-    status = np.zeros(J, dtype=np.int64)
-    residual = np.zeros(J)
-    g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    L = np.empty((n, n))
-    free = np.empty(n, dtype=np.int64)
+    iterations, status, residual, g, d, zt, y, L, free = _box_workspace(J, n)
     for j in range(J):
         iterations[j], status[j], residual[j] = _box_qp_one(P[j], q[j], lo[j], hi[j], z[j], eps_abs, eps_rel,
                                                             max_iter, g, d, zt, L, y, free)
@@ -1169,25 +1182,13 @@ def box_qp_blocks_prefactored(P, L, ok, q, lo, hi, z0, eps_abs, eps_rel, max_ite
     returns (an unconstrained block counts one iteration)."""
     J, n = q.shape
     z = z0.copy()
-    iterations = np.zeros(J, dtype=np.int64)
-    status = np.zeros(J, dtype=np.int64)
-    residual = np.zeros(J)
-    g, d, zt, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    Lw = np.empty((n, n))
-    free = np.empty(n, dtype=np.int64)
+    iterations, status, residual, g, d, zt, y, Lw, free = _box_workspace(J, n)
     for j in range(J):
         inside = ok[j]
         if inside:
             for a in range(n):
-                acc = -q[j, a]
-                for col in range(a):
-                    acc -= L[j, a, col] * y[col]
-                y[a] = acc / L[j, a, a]
-            for a in range(n - 1, -1, -1):
-                acc = y[a]
-                for col in range(a + 1, n):
-                    acc -= L[j, col, a] * y[col]
-                y[a] = acc / L[j, a, a]
+                y[a] = -q[j, a]
+            _substitute(L[j], n, y)
             for a in range(n):
                 # strictly inside, or on a bound it equals (padding: lo = hi = 0)
                 if not ((lo[j, a] < y[a] < hi[j, a]) or (lo[j, a] == hi[j, a] == y[a])):
