@@ -20,6 +20,8 @@ from slmpc.estimation import KalmanEstimator
 from slmpc.models.base import JointBlock, Model
 from slmpc.simulation import Plant, Sensor, disturbance_profile
 
+from .conftest import random_state
+
 
 class LinearArm(Model):
     """Two decoupled damped masses on springs, ``x = [q, q']``: an LTI model with joint forces."""
@@ -582,3 +584,57 @@ def test_steady_filter_options_are_checked():
     assert KalmanEstimator(model, 0.02, gain="steady").jump_threshold is None
     spec = config.build(_cfg(sensor={"measured": "position"}, estimator={"gain": "steady"}))
     assert spec.controller.estimator.steady
+
+
+def test_joint_force_scale_is_the_force_matrix_over_the_input_matrix(any_model, rng):
+    """Where a model declares ``joint_force_scale`` (rigid arms, the inner PD on any of them),
+    ``F(x) = B(x) diag(s)`` at random states, with ``F`` computed apart
+    (``joint_force_input``, not from the factorization); the others declare none."""
+    scale = any_model.joint_force_scale()
+    if scale is None:
+        return
+    assert scale.shape == (any_model.nu,) == (any_model.position_indices.size,)
+    for _ in range(3):
+        x = random_state(any_model, rng, 0.5)
+        _, B, _ = any_model.factorized(x)
+        np.testing.assert_allclose(B * scale, any_model.joint_force_input(x), rtol=1e-10, atol=1e-12)
+    for model in (slmpc.robots.two_link(), inner_pd_arm(), slmpc.robots.inner_pd(slmpc.robots.planar_chain(4), kp=8.0, kd=2.0)):
+        assert model.joint_force_scale() is not None  # the fast step's models do declare it
+
+
+def test_steady_filter_fast_step_equals_the_general_step(rng):
+    """The step that folds the force into the input (``B (u + s d)``, the estimate written
+    by the kernel) against the general compiled step (``F`` made, ``_force_scale`` off), over
+    a closed loop on a 4-joint inner-PD chain that hands the filter its factorization."""
+    model = slmpc.robots.inner_pd(slmpc.robots.planar_chain(4, m=1.0, l=0.3, lc=0.15), kp=15.0, kd=4.0)
+    fast, general = (KalmanEstimator(model, 0.01, gain="steady", disturbance_rate=3.0) for _ in range(2))
+    assert fast._force_scale is not None
+    general._force_scale = None
+    plant = Plant(model, model.goal_state(np.full(4, -0.2)), disturbance=lambda t, x: np.array([0.3, -0.2, 0.1, 0.0]))
+    u = model.equilibrium_input(model.goal_state(np.full(4, 0.1)))
+    used = 0
+    for k in range(200):
+        y = plant.x[:4] + 1e-3 * rng.standard_normal(4)
+        a = fast.update(y, None if k == 0 else u, None if k == 0 else (fast_x, model.factorized(fast_x)))
+        b = general.update(y, None if k == 0 else u)
+        used += k > 0
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(a.d, b.d, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(a.saturated, b.saturated)
+        fast_x = a.x
+        plant.step(u, 0.01)
+    assert used == 199 and np.abs(a.d).max() > 0.05  # it ran the fast step and learned a force
+
+
+def test_steady_filter_fast_step_names_a_bad_measurement():
+    """A NaN measurement in the fast step is refused by name and leaves the estimate as it was."""
+    model = inner_pd_arm()
+    est = KalmanEstimator(model, 0.02, gain="steady")
+    u = model.equilibrium_input(model.goal_state([0.3, 0.2]))
+    est.update(np.array([0.3, 0.2]), None)
+    est.update(np.array([0.3, 0.2]), u)
+    before = est.z.copy()
+    with pytest.raises(ParameterError, match="y must be finite"):
+        est.update(np.array([np.nan, 0.2]), u)
+    np.testing.assert_array_equal(est.z, before)
+    assert np.all(np.isfinite(est.update(np.array([0.3, 0.2]), u).x))

@@ -34,7 +34,7 @@ import numpy as np
 
 import slmpc
 from slmpc import config
-from slmpc.estimation import CoupledTorqueKalman, KalmanEstimator
+from slmpc.estimation import CoupledTorqueKalman, Estimate, KalmanEstimator
 from slmpc.simulation import Sensor
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -217,8 +217,6 @@ class _FixedEstimate:
         pass
 
     def update(self, y, u_applied, *_):
-        from slmpc.estimation import Estimate
-
         return Estimate(np.array(y, dtype=float), self.d.copy(), np.zeros(self.nd, dtype=bool))
 
 

@@ -485,13 +485,23 @@ def steady_step(A, B, c, F, u, dt, predict, z, gain, measured, y, d_max):
     is not finite."""
     nz, nd = z.shape[0], d_max.shape[0]
     nx = nz - nd
-    ny = measured.shape[0]
     zn = np.empty(nz)
     if predict:
         if not implicit_euler_step(A, B, c, F, u, dt, z, zn):
             return False
     else:
         zn[:nx] = z[:nx]
+    return _steady_correct(zn, z, gain, measured, y, d_max)
+
+
+@njit(cache=True)
+def _steady_correct(zn, z, gain, measured, y, d_max):
+    """The correction of :func:`steady_step`: ``zn[:nx]`` holds the predicted state;
+    ``d`` is carried from ``z``, both corrected and ``d`` clipped, and ``z`` overwritten
+    (False and ``z`` unchanged when the result is not finite)."""
+    nz, nd = z.shape[0], d_max.shape[0]
+    nx = nz - nd
+    ny = measured.shape[0]
     for j in range(nd):
         zn[nx + j] = z[nx + j]
     nu = np.empty(ny)
@@ -509,4 +519,31 @@ def steady_step(A, B, c, F, u, dt, predict, z, gain, measured, y, d_max):
     for j in range(nd):
         zn[nx + j] = min(max(zn[nx + j], -d_max[j]), d_max[j])
     z[:] = zn
+    return True
+
+
+@njit(cache=True)
+def steady_update(A, B, c, scale, u, dt, z, gain, measured, y, d_max, x_out, d_out, saturated):
+    """:func:`steady_step` with a prediction, for a model whose joint force enters as its
+    input does, scaled (``F = B diag(scale)``, ``nd = nu``): ``B u + F d = B (u + scale d)``,
+    so no force matrix is made. The estimate is written out: ``x_out`` (``(nx,)``) and
+    ``d_out`` (``(nd,)``) copies of ``z``'s parts, ``saturated[j]`` whether ``d_j`` sits at
+    its bound (``|d_j| >= d_max_j (1 - 1e-12)``, the test of
+    :class:`~slmpc.estimation.kalman.Estimate`). Returns False (``z`` and the outputs
+    unchanged) as :func:`steady_step` does."""
+    nz, nd = z.shape[0], d_max.shape[0]
+    nx = nz - nd
+    v = np.empty(nd)
+    for j in range(nd):
+        v[j] = u[j] + scale[j] * z[nx + j]
+    zn = np.empty(nz)
+    if not implicit_euler_step(A, B, c, np.empty((nx, 0)), v, dt, z, zn):
+        return False
+    if not _steady_correct(zn, z, gain, measured, y, d_max):
+        return False
+    for i in range(nx):
+        x_out[i] = z[i]
+    for j in range(nd):
+        d_out[j] = z[nx + j]
+        saturated[j] = abs(z[nx + j]) >= d_max[j] * (1 - 1e-12)
     return True

@@ -235,6 +235,7 @@ class KalmanEstimator:
         self.W = self._process_covariance()
         self.check_detectable(x_ref)
         self._steady = self._steady_gain(x_ref) if self.steady else None
+        self._force_scale = self._scale_of_force() if self.steady else None
         self.reset()
 
     # -- set-up ----------------------------------------------------------------------------
@@ -442,6 +443,9 @@ class KalmanEstimator:
         Estimate
             At the time of the step (predicted forward over ``delay`` steps).
         """
+        if self.steady and self.jit and self.delay == 0 and self.z is not None and u_applied is not None \
+                and type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (self.ny,):
+            return self._update_steady(y, u_applied, factorization)  # y's finiteness: checked there
         y = _measurement(y, self.ny)
         nx = self.model.nx
         if self.z is None:
@@ -471,6 +475,48 @@ class KalmanEstimator:
             z = Phi @ z + cst
         d = z[nx:].copy()
         return Estimate(z[:nx].copy(), d, np.abs(d) >= self.d_max * (1 - 1e-12))
+
+    def _scale_of_force(self) -> np.ndarray | None:
+        """The model's :meth:`~slmpc.models.base.Model.joint_force_scale` when it serves
+        the steady step (``(nd,)``, finite, ``nd = nu``, under Fixed State), else ``None``."""
+        model = self.model
+        if self.linearization != "fixed_state" or self.nd == 0 or self.nd != model.nu:
+            return None
+        scale = model.joint_force_scale()
+        if scale is None:
+            return None
+        scale = np.ascontiguousarray(scale, dtype=float)
+        return scale if scale.shape == (self.nd,) and np.all(np.isfinite(scale)) else None
+
+    def _update_steady(self, y: np.ndarray, u_applied, factorization) -> Estimate:
+        """:meth:`update` of the compiled steady-state filter without a delay (each step's
+        case once started) for a float ``(ny,)`` measurement: the same step as
+        :meth:`_step_steady`, with the estimate written out by the kernel; no input
+        history is kept (none is needed). A measurement that is not finite makes the
+        step's result not finite: only then is ``y`` checked, for its typed error."""
+        model = self.model
+        nx, nu = model.nx, model.nu
+        u = u_applied if type(u_applied) is np.ndarray and u_applied.dtype == np.float64 \
+            and u_applied.shape == (nu,) else np.array(u_applied, dtype=float)
+        known = None
+        if factorization is not None and np.asarray(factorization[0]).tobytes() == self._state_key:
+            known = factorization[1]  # the controller's, at the estimate
+        scale = self._force_scale
+        if scale is None:
+            self._step_steady(_measurement(y, self.ny), u, known)
+            z = self.z
+            self._state_key = z[:nx].tobytes()
+            d = z[nx:].copy()
+            return Estimate(z[:nx].copy(), d, np.abs(d) >= self.d_max * (1 - 1e-12))
+        A, B, c = model.factorized(self.z[:nx]) if known is None else known
+        x, d, saturated = np.empty(nx), np.empty(self.nd), np.empty(self.nd, dtype=np.bool_)
+        if not _kernels().steady_update(A, B, c, scale, u, self.dt, self.z, self.gain, self.measured_indices, y,
+                                        self.d_max, x, d, saturated):
+            _measurement(y, self.ny)  # NonFiniteError naming y when it is y
+            raise np.linalg.LinAlgError("the steady-state filter's step is singular or not finite: reset() the "
+                                        "estimator")
+        self._state_key = x.tobytes()
+        return Estimate(x, d, saturated)
 
     def _step_compiled(self, y: np.ndarray, u: np.ndarray | None, factorization) -> None:
         """Predict (with ``u``, unless ``None``) and correct in one call of the kernel."""

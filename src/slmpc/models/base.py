@@ -271,6 +271,13 @@ class Model(ABC):
         take it from there instead of computing it again."""
         return self.joint_force_input(x)
 
+    def joint_force_scale(self) -> np.ndarray | None:
+        """``s`` (``(nu,)``, ``nu = n``) for a model whose joint force enters as its input
+        does, scaled: :meth:`joint_force_from` is ``B diag(s)`` for the factorization's
+        ``B`` at every state, so ``B u + F d = B (u + s d)`` (the steady-state filter's
+        step then makes no ``F``). ``None`` (default): no such relation."""
+        return None
+
     def equilibrium(self, x_goal, d=None) -> tuple[np.ndarray, np.ndarray]:
         """``(x_eq, u_eq)``: the state and input that hold the positions of ``x_goal``
         at rest under a constant joint force ``d`` (``(n,)``, default none).

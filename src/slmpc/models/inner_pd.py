@@ -215,6 +215,10 @@ class InnerPD(Model):
         """``B K_p^-1`` (``B = B_0 K_p``): the arm's torque input matrix."""
         return factorization[1] / self.kp
 
+    def joint_force_scale(self) -> np.ndarray:
+        """``K_p^-1``: :meth:`joint_force_from` is ``B K_p^-1``."""
+        return 1.0 / self.kp
+
     def equilibrium(self, x_goal, d=None):
         """``(x_goal, q_goal + K_p^-1 (g - g_hat - d)(q_goal))``: the command whose PD
         torque, with ``d``, holds the goal (closed form of :meth:`~slmpc.models.base.Model.equilibrium`)."""

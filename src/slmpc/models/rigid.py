@@ -153,6 +153,10 @@ class RigidArm(Model):
         """``B`` itself: a joint torque enters as the input torque does."""
         return factorization[1]
 
+    def joint_force_scale(self) -> np.ndarray:
+        """Ones: :meth:`joint_force_from` is ``B`` itself."""
+        return np.ones(self.nu)
+
     def joint_force_input(self, x) -> np.ndarray:
         """``[[0], [D^-1(q)]]`` (``(2n, n)``): a joint torque enters as the input does."""
         n = self.n
