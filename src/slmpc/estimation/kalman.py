@@ -443,8 +443,8 @@ class KalmanEstimator:
         Estimate
             At the time of the step (predicted forward over ``delay`` steps).
         """
-        if self.steady and self.jit and self.delay == 0 and self.z is not None and u_applied is not None \
-                and type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (self.ny,):
+        if self._force_scale is not None and self.jit and self.delay == 0 and self.z is not None \
+                and u_applied is not None and type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (self.ny,):
             return self._update_steady(y, u_applied, factorization)  # y's finiteness: checked there
         y = _measurement(y, self.ny)
         nx = self.model.nx
@@ -490,9 +490,10 @@ class KalmanEstimator:
 
     def _update_steady(self, y: np.ndarray, u_applied, factorization) -> Estimate:
         """:meth:`update` of the compiled steady-state filter without a delay (each step's
-        case once started) for a float ``(ny,)`` measurement: the same step as
-        :meth:`_step_steady`, with the estimate written out by the kernel; no input
-        history is kept (none is needed). A measurement that is not finite makes the
+        case once started) for a float ``(ny,)`` measurement, on a model that declares
+        its force scale: the same step as :meth:`_step_steady`, the force folded into the
+        input and the estimate written out by the kernel; no input history is kept (none
+        is needed). A measurement that is not finite makes the
         step's result not finite: only then is ``y`` checked, for its typed error."""
         model = self.model
         nx, nu = model.nx, model.nu
@@ -501,18 +502,11 @@ class KalmanEstimator:
         known = None
         if factorization is not None and np.asarray(factorization[0]).tobytes() == self._state_key:
             known = factorization[1]  # the controller's, at the estimate
-        scale = self._force_scale
-        if scale is None:
-            self._step_steady(_measurement(y, self.ny), u, known)
-            z = self.z
-            self._state_key = z[:nx].tobytes()
-            d = z[nx:].copy()
-            return Estimate(z[:nx].copy(), d, np.abs(d) >= self.d_max * (1 - 1e-12))
         A, B, c = model.factorized(self.z[:nx]) if known is None else known
         x, d, saturated = np.empty(nx), np.empty(self.nd), np.empty(self.nd, dtype=np.bool_)
-        if not _kernels().steady_update(A, B, c, scale, u, self.dt, self.z, self.gain, self.measured_indices, y,
-                                        self.d_max, x, d, saturated):
-            _measurement(y, self.ny)  # NonFiniteError naming y when it is y
+        if not _kernels().steady_update(A, B, c, self._force_scale, u, self.dt, self.z, self.gain,
+                                        self.measured_indices, y, self.d_max, x, d, saturated):
+            _measurement(y, self.ny)  # the typed error naming y, when y is the cause
             raise np.linalg.LinAlgError("the steady-state filter's step is singular or not finite: reset() the "
                                         "estimator")
         self._state_key = x.tobytes()
