@@ -503,3 +503,105 @@ def test_benchmark_script_runs_and_writes_json(tmp_path, monkeypatch):
         assert r["steps"] == 3 and r["success_rate"] == 1.0 and r["solve_ms"]["median"] > 0
     assert saved["ga_gap"]["default (64 x 20)"]["min"] >= -1e-9
     assert report["horizon"] == 50 and report["segments"] == 10
+
+
+class _Transcribed(QPSolver):
+    """The QP solver under another type: :meth:`MPC.step` then builds the step's
+    ``LinearProblem`` and calls :meth:`QPSolver.solve`, the path the direct one must equal."""
+
+
+def _direct_and_transcribed(model, linearization, estimator=lambda: None, **options):
+    direct = slmpc.MPC(model, linearization=linearization, solver="qp", estimator=estimator(), **options)
+    transcribed = slmpc.MPC(model, linearization=linearization, solver="qp", estimator=estimator(), **options)
+    transcribed.solver.__class__ = _Transcribed
+    return direct, transcribed
+
+
+def _assert_same_steps(direct, transcribed, states, goal, measure=lambda x: x):
+    """Both controllers on the same states: the same commands, plans, costs and records;
+    returns how many steps took the direct path (``data.step_model`` left empty)."""
+    took = 0
+    for x in states:
+        u_d, u_t = direct.step(measure(x), goal), transcribed.step(measure(x), goal)
+        np.testing.assert_allclose(u_d, u_t, rtol=0, atol=1e-12)
+        a, b = direct.records[-1], transcribed.records[-1]
+        assert (a.status, a.message, a.iterations) == (b.status, b.message, b.iterations)
+        np.testing.assert_allclose(a.cost, b.cost, rtol=1e-12)
+        if a.disturbance is not None:
+            np.testing.assert_allclose(a.disturbance, b.disturbance, rtol=0, atol=1e-12)
+        r_d, r_t = direct.last_result, transcribed.last_result
+        if r_t is not None and r_t.x_pred is not None:
+            np.testing.assert_allclose(r_d.x_pred, r_t.x_pred, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(r_d.blocks, r_t.blocks, rtol=0, atol=1e-12)
+            assert r_d.info["backend"] == r_t.info["backend"]
+        took += direct.data.step_model is None
+        assert transcribed.data.step_model is not None or transcribed.ocp.linearization == "taylor" \
+            or a.status != "solved"
+    return took
+
+
+@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
+def test_direct_step_equals_the_transcribed_step_on_every_model(any_model, linearization):
+    """``OCP.direct_step`` + ``QPSolver.solve_direct`` (no problem object) against
+    ``transcribe`` + ``solve`` over a closed loop: the same commands and records."""
+    from .conftest import random_state
+
+    model = any_model
+    rng = np.random.default_rng(3)
+    direct, transcribed = _direct_and_transcribed(model, linearization, dt=0.02, horizon=12, segments=4)
+    goal = random_state(model, rng, 0.3)
+    plant = slmpc.simulation.Plant(model, random_state(model, rng, 0.3))
+    states = []
+    for _ in range(12):
+        states.append(plant.x.copy())
+        plant.step(transcribed.step(plant.x, goal), 0.02)
+    transcribed.reset()
+    took = _assert_same_steps(direct, transcribed, states, goal)
+    compiled = direct.ocp._step_kernel(direct.data, states[-1], direct.goal_input(goal), None)[0] is not None
+    assert took == (len(states) if compiled else 0)
+
+
+def test_direct_step_equals_the_transcribed_step_offset_free_and_at_torque_level():
+    """The 7-joint chain under the inner PD with the steady-state filter (the estimate and
+    the target under it), and the torque-level chain whose bounds the plan meets."""
+    from slmpc.estimation import KalmanEstimator
+
+    arm = slmpc.robots.planar_chain(7, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+    model = slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0)
+    options = dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * 7 + [1.0] * 7, R=0.01)
+    direct, transcribed = _direct_and_transcribed(model, "coupled_torque",
+                                                  lambda: KalmanEstimator(model, 0.01, gain="steady"), **options)
+    x0, goal = np.r_[np.full(7, -0.3), np.zeros(7)], np.r_[np.full(7, 0.2), np.zeros(7)]
+    plant = slmpc.simulation.Plant(model, x0, disturbance=lambda t, x: np.full(7, 0.3))
+    states = []
+    for _ in range(40):
+        states.append(plant.x.copy())
+        plant.step(transcribed.step(plant.x[:7], goal), 0.01)
+    assert np.abs(transcribed.estimate.d).max() > 0.05  # the target moved with the estimate
+    transcribed.reset()
+    assert _assert_same_steps(direct, transcribed, states, goal, measure=lambda x: x[:7]) == len(states)
+
+    for linearization in ("fixed_state", "taylor"):
+        direct, transcribed = _direct_and_transcribed(arm, linearization, u_min=-20.0, u_max=20.0, **options)
+        plant = slmpc.simulation.Plant(arm, x0)
+        states = []
+        for _ in range(30):
+            states.append(plant.x.copy())
+            plant.step(transcribed.step(plant.x, goal), 0.01)
+        assert np.any(np.abs(np.array([r.u[0] for r in transcribed.records])) >= 20.0 - 1e-9)  # bounds active
+        transcribed.reset()
+        assert _assert_same_steps(direct, transcribed, states, goal) == len(states)
+
+
+def test_direct_step_is_not_taken_where_the_step_needs_its_problem():
+    """A reference, joint limits, iterated coupling and another backend go through
+    ``transcribe``; a Coupled-Torque estimator reads the block model it leaves out."""
+    from slmpc.estimation import CoupledTorqueKalman
+
+    model = _two_link()
+    for options in ({"limits": "soft", "q_max": [1.0, 1.0]}, {"coupling_iterations": 2}, {"backend": "osqp"},
+                    {"jit": False}, {"estimator": CoupledTorqueKalman(model, CL_OPTIONS["dt"])}, {}):
+        mpc = slmpc.MPC(model, linearization="coupled_torque", solver="qp", **{**CL_OPTIONS, **options})
+        mpc.step(CL_X0[:2] if "estimator" in options else CL_X0, CL_GOAL)
+        assert mpc.records[-1].status == "solved", options
+        assert (mpc.data.step_model is None) == (not options), options  # only the plain step is direct

@@ -58,6 +58,7 @@ from ..reference import Reference
 from ..problem import OCP, LinearProblem, shift_segments
 from ..problem.limits import violation
 from ..solvers import SolveResult, Status, solver_class, solver_options, solvers_for
+from ..solvers.qp import QPSolver
 from .records import StepRecord
 
 logger = logging.getLogger("slmpc")
@@ -532,13 +533,24 @@ class MPC:
             u_start = self._u_prev
         else:
             u_start = self.goal_input(x_goal) if window is None else window[1][0]
+        previous = self.last_result.blocks if self.last_result is not None else None
+        if window is None and type(self.solver) is QPSolver \
+                and getattr(self.estimator, "linearization", None) != "coupled_torque":
+            # the compiled QP on a fixed goal: its arrays straight from the step model, no
+            # problem object (OCP.direct_step; a Coupled-Torque estimator reads that
+            # model's blocks, which it leaves out); None: the general path below
+            arrays = self.ocp.direct_step(self.data, x, x_goal, u_start, disturbance)
+            if arrays is not None:
+                t1 = time.perf_counter()
+                result = self.solver.solve_direct(arrays, self.data, self.ocp.shift(self.data, previous))
+                if result is not None:
+                    return result, t1
         guess = None
         if self.ocp.linearize_along == "trajectory" and self.last_result is not None \
                 and self.last_result.x_pred is not None:
             guess = (self.last_result.x_pred, self.last_result.u)
         problem = self.ocp.transcribe(self.data, x, x_goal, u_start, disturbance, guess, window)
         t1 = time.perf_counter()
-        previous = self.last_result.blocks if self.last_result is not None else None
         warm = self.ocp.shift(self.data, previous)
         budget = None
         if self.time_budget is not None:

@@ -407,6 +407,37 @@ class OCP:
                              self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks,
                              state_limits=data.state_limits)
 
+    def direct_step(self, data: OCPData, x: np.ndarray, x_goal: np.ndarray, u_start: np.ndarray | None = None,
+                    disturbance: np.ndarray | None = None):
+        """The arrays of :meth:`transcribe`'s problem for a compiled solve, without the
+        :class:`~slmpc.problem.step.LinearProblem` around them: what a step on a fixed
+        goal waits for, where building that object and reading it back cost as much
+        as the linearization.
+
+        Same arguments as :meth:`transcribe`. Returns ``(Ad, Bd, cd, x0, x_refs,
+        u_refs, Q_f)`` by blocks (``x0 (J, ns)``, ``x_refs (J, 1, ns)``, ``u_refs (J,
+        1, nb)``, ``Q_f (J, ns, ns)``; the weights and bounds are ``data``'s), the
+        same numbers as the problem's, or ``None`` where the step needs
+        :meth:`transcribe`: the nonlinear model, iterated Coupled Torque, joint limits,
+        a linearization along the trajectory, and whatever the compiled step model
+        declines (:meth:`_step_model_compiled`; the NumPy path then names the
+        failure). It leaves ``data.factorization`` as :meth:`transcribe` does and
+        ``data.step_model`` empty: an estimator that predicts with the block model
+        (``CoupledTorqueKalman``) needs :meth:`transcribe`.
+        """
+        if self.nonlinear or self.coupling_iterations or data.state_limits is not None \
+                or self.linearize_along == "trajectory" or self.linearization not in LINEARIZATIONS:
+            return None
+        x_goal, u_goal = self.target(data, x_goal, disturbance)
+        _, Q_f = self.terminal_weight(data, x_goal, u_goal)
+        blocks, _ = self._step_kernel(data, x, u_goal if u_start is None else u_start, disturbance)
+        if blocks is None:
+            return None
+        data.step_model = None
+        idx = data.index
+        return (blocks[3], blocks[4], blocks[5], idx.gather_state(x), idx.gather_state(x_goal)[:, None, :],
+                idx.gather_input(u_goal)[:, None, :], Q_f)
+
     def _path(self, reference, disturbance):
         """A reference window, checked, and shifted under a disturbance by the target's
         correction at its last point (exact for a path that ends at rest)."""
@@ -542,6 +573,20 @@ class OCP:
         of other types or shapes) and whenever it met a non-finite value, so that the
         same typed error names the same stage and matrix as before.
         """
+        blocks, factorization = self._step_kernel(data, x, u_start, disturbance)
+        if blocks is None:
+            return None, factorization
+        Ab, Bb, cb, Ad, Bd, cd = blocks
+        idx = data.index
+        lin = AffineBlocks(Ab, Bb, cb, idx, self.model.nx, self.model.nu, self.linearization, x.copy(),
+                           u_start.copy())
+        data.step_model = (x, lin, Ad, Bd, cd)  # what the NumPy path leaves for the estimator (see there)
+        return DiscreteBlocks(Ad, Bd, cd, idx, self.dt, self.discretization), factorization
+
+    def _step_kernel(self, data: OCPData, x, u_start, disturbance):
+        """``((Ab, Bb, cb, Ad, Bd, cd) or None, factorization or None)``: the compiled
+        call of :meth:`_step_model_compiled`, which leaves ``data.factorization`` (see
+        :meth:`discrete_model`) and nothing else."""
         method = METHODS.get(self.discretization)
         model = self.model
         nx, nu = model.nx, model.nu
@@ -573,16 +618,12 @@ class OCP:
                 return None, factorization
         idx = data.index
         coupled = self.linearization == "coupled_torque"
-        Ab, Bb, cb, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs,
-                                                             self.dt, method, PADE6, PADE13, coupled)
+        *blocks, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs, self.dt, method,
+                                              PADE6, PADE13, coupled)
         if status != OK:
             return None, factorization
-        x_start = x.copy()
-        lin = AffineBlocks(Ab, Bb, cb, idx, nx, nu, self.linearization, x_start, u_start.copy())
-        # what the NumPy path leaves for the estimator (see there)
         data.factorization = None if factorization is None else (x, factorization)
-        data.step_model = (x, lin, Ad, Bd, cd)
-        return DiscreteBlocks(Ad, Bd, cd, idx, self.dt, self.discretization), factorization
+        return blocks, factorization
 
     def shift(self, data: OCPData, blocks: np.ndarray | None) -> np.ndarray | None:
         """The previous step's plan ``(J, S, nb)`` shifted by one step: the warm start

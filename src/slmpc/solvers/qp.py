@@ -621,7 +621,11 @@ class QPSolver(Solver):
     def _start_point(self, problem: LinearProblem, warm) -> tuple[np.ndarray, bool]:
         """``(z0 (J, S nb), cold)``: the shifted warm start when usable, else the goal's
         equilibrium input on every segment (``cold=True``)."""
-        J, S, nb = problem.n_blocks, problem.segments, problem.block_inputs
+        return self._start(problem.n_blocks, problem.segments, problem.block_inputs, problem.u_ref, warm)
+
+    def _start(self, J: int, S: int, nb: int, u_ref: np.ndarray, warm) -> tuple[np.ndarray, bool]:
+        """:meth:`_start_point` of ``J`` blocks of ``S`` segments of ``nb`` inputs,
+        ``u_ref (J, nb)`` the goal's input."""
         if warm is not None and np.shape(warm) != (J, S, nb):
             raise ShapeError(f"warm has shape {np.shape(warm)}, expected ({J}, {S}, {nb}): (blocks, segments, "
                              f"inputs per block) of this problem")
@@ -634,7 +638,7 @@ class QPSolver(Solver):
             # not finite needs the entries tested (an overflow, or a bad warm start)
             if math.isfinite(warm.sum()) or np.isfinite(warm).all():
                 return warm.reshape(J, S * nb), False
-        return np.tile(problem.u_ref, (1, S)), True
+        return np.tile(u_ref, (1, S)), True
 
     def _solve_stepwise(self, problem: LinearProblem, z0, cold: bool, backend: str, use_jit: bool, t0: float):
         """Condense, solve by ``backend`` (or in closed form without bounds), roll out."""
@@ -720,14 +724,39 @@ class QPSolver(Solver):
     # ------------------------------------------------------------------------------------
     def _solve_jit(self, problem: LinearProblem, z0: np.ndarray, t0: float) -> SolveResult:
         """The fused compiled path: condense, solve and roll out every block in one call."""
-        model, index = problem.model, problem.index
-        S = problem.segments
+        model = problem.model
+        result = self._solve_blocks(model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs, problem.u_refs,
+                                    problem.Q, problem.R, problem.Q_f, problem.lo, problem.hi, problem.index,
+                                    problem.horizon, problem.segments, problem.nx, problem.nu, z0, t0)
+        if not result.success and not np.all(np.isfinite(result.u)):
+            return self._failed(problem, z0, result.status, result.message, t0, result.info, result.iterations)
+        return result
+
+    def solve_direct(self, arrays: tuple, data, warm=None) -> SolveResult | None:
+        """:meth:`solve` on the arrays of :meth:`OCP.direct_step <slmpc.problem.ocp.OCP.direct_step>`
+        (``data``: the controller's :class:`~slmpc.problem.ocp.OCPData`), the same
+        result without the problem object; ``None`` where :meth:`solve` would do more
+        than the compiled batched solve (another backend, ``jit=False``) or the solve
+        failed (:meth:`solve` then falls back and names the failure)."""
+        t0 = time.perf_counter()
+        if self.backend not in ("auto", "batched") or not self._use_jit():
+            return None
+        ocp = self.ocp
+        Ad, Bd, cd, x0, x_refs, u_refs, Q_f = arrays
+        z0, _ = self._start(data.n_blocks, ocp.segments, data.block_inputs, u_refs[:, 0], warm)
+        result = self._solve_blocks(Ad, Bd, cd, x0, x_refs, u_refs, data.Q, data.R, Q_f, data.lo, data.hi,
+                                    data.index, ocp.horizon, ocp.segments, ocp.model.nx, ocp.model.nu, z0, t0)
+        return result if result.success else None
+
+    def _solve_blocks(self, Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, lo, hi, index, horizon: int, S: int,
+                      nx: int, nu: int, z0, t0: float) -> SolveResult:
+        """The compiled batched solve of every block (``_qp_kernels.solve_blocks``) and its
+        result; a failed one has ``x_pred`` and ``blocks`` unset."""
         (Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded, worst, most_iterations,
          largest_residual) = _kernels().solve_blocks(
-            model.Ad, model.Bd, model.cd, problem.x0, problem.x_refs, problem.u_refs, problem.Q, problem.R,
-            problem.Q_f, problem.lo, problem.hi, index.states, index.inputs, segment_layout(problem.horizon, S)[0],
-            S, problem.nx, problem.nu, z0, *self.tolerances("batched"), self.max_iter)
-        n = S * problem.block_inputs
+            Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, lo, hi, index.states, index.inputs,
+            segment_layout(horizon, S)[0], S, nx, nu, z0, *self.tolerances("batched"), self.max_iter)
+        n = S * lo.shape[1]
         if unbounded and worst == 0:
             iterations, status, success, message = 0, "solved", True, "closed form (every bound infinite)"
         else:
@@ -736,8 +765,6 @@ class QPSolver(Solver):
         info = {"backend": "closed_form" if unbounded else "batched", "jit": True, "residual": largest_residual,
                 "block_iterations": block_iterations, "block_costs": costs}
         if not success:
-            if not np.all(np.isfinite(u)):
-                return self._failed(problem, z0, status, message, t0, info, iterations)
             return SolveResult(u=u, cost=float(costs.sum()), status=status, message=message,
                                iterations=iterations, solve_time=time.perf_counter() - t0, info=info)
         return SolveResult(u=u, cost=float(costs.sum()), status=status, message=message,
