@@ -428,15 +428,17 @@ class OCP:
         if self.nonlinear or self.coupling_iterations or data.state_limits is not None \
                 or self.linearize_along == "trajectory" or self.linearization not in LINEARIZATIONS:
             return None
-        x_goal, u_goal = self.target(data, x_goal, disturbance)
+        x_goal, u_goal = self.target(data, np.asarray(x_goal, dtype=float), disturbance)
         _, Q_f = self.terminal_weight(data, x_goal, u_goal)
         blocks, _ = self._step_kernel(data, x, u_goal if u_start is None else u_start, disturbance)
         if blocks is None:
             return None
         data.step_model = None
         idx = data.index
-        return (blocks[3], blocks[4], blocks[5], idx.gather_state(x), idx.gather_state(x_goal)[:, None, :],
-                idx.gather_input(u_goal)[:, None, :], Q_f)
+        key = (x_goal.tobytes(), u_goal.tobytes())
+        if data.direct_refs is None or data.direct_refs[0] != key:  # a fixed goal: gathered once
+            data.direct_refs = (key, idx.gather_state(x_goal)[:, None, :], idx.gather_input(u_goal)[:, None, :])
+        return blocks[3], blocks[4], blocks[5], idx.gather_state(x), data.direct_refs[1], data.direct_refs[2], Q_f
 
     def _path(self, reference, disturbance):
         """A reference window, checked, and shifted under a disturbance by the target's
@@ -666,6 +668,9 @@ class OCPData:
         sensitivity to a joint disturbance (:meth:`Model.equilibrium_sensitivity
         <slmpc.models.base.Model.equilibrium_sensitivity>`), and the bounds the target
         is clipped to, for offset-free targets.
+    direct_refs : tuple or None
+        ``((goal key, target input key), x_refs, u_refs)``: the last goal and target by
+        blocks, as :meth:`OCP.direct_step` hands them on (a cache).
     coupled_index : BlockIndex or None
         The one-block layout of iterated Coupled Torque's coupled model (made on first use).
     state_limits, full_limits : StateLimits or None
@@ -687,6 +692,7 @@ class OCPData:
     reference_cache: tuple | None = None
     terminal_cache: tuple | None = None
     sensitivity: tuple | None = None
+    direct_refs: tuple | None = None
     coupled_index: BlockIndex | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None

@@ -626,7 +626,7 @@ class QPSolver(Solver):
     def _start(self, J: int, S: int, nb: int, u_ref: np.ndarray, warm) -> tuple[np.ndarray, bool]:
         """:meth:`_start_point` of ``J`` blocks of ``S`` segments of ``nb`` inputs,
         ``u_ref (J, nb)`` the goal's input."""
-        if warm is not None and np.shape(warm) != (J, S, nb):
+        if warm is not None and (warm.shape if type(warm) is np.ndarray else np.shape(warm)) != (J, S, nb):
             raise ShapeError(f"warm has shape {np.shape(warm)}, expected ({J}, {S}, {nb}): (blocks, segments, "
                              f"inputs per block) of this problem")
         if self.warm_start and warm is not None:
