@@ -435,10 +435,15 @@ class OCP:
             return None
         data.step_model = None
         idx = data.index
-        key = (x_goal.tobytes(), u_goal.tobytes())
-        if data.direct_refs is None or data.direct_refs[0] != key:  # a fixed goal: gathered once
-            data.direct_refs = (key, idx.gather_state(x_goal)[:, None, :], idx.gather_input(u_goal)[:, None, :])
-        return blocks[3], blocks[4], blocks[5], idx.gather_state(x), data.direct_refs[1], data.direct_refs[2], Q_f
+        # a fixed goal is gathered once; its target input moves with an estimated disturbance
+        refs = data.direct_refs
+        x_key, u_key = x_goal.tobytes(), u_goal.tobytes()
+        if refs is None or refs[0] != x_key:
+            refs = (x_key, idx.gather_state(x_goal)[:, None, :], None, None)
+        if refs[2] != u_key:
+            refs = (*refs[:2], u_key, idx.gather_input(u_goal)[:, None, :])
+        data.direct_refs = refs
+        return blocks[3], blocks[4], blocks[5], idx.gather_state(x), refs[1], refs[3], Q_f
 
     def _path(self, reference, disturbance):
         """A reference window, checked, and shifted under a disturbance by the target's
@@ -669,8 +674,8 @@ class OCPData:
         <slmpc.models.base.Model.equilibrium_sensitivity>`), and the bounds the target
         is clipped to, for offset-free targets.
     direct_refs : tuple or None
-        ``((goal key, target input key), x_refs, u_refs)``: the last goal and target by
-        blocks, as :meth:`OCP.direct_step` hands them on (a cache).
+        ``(goal key, x_refs, target input key, u_refs)``: the last goal and target input
+        by blocks, as :meth:`OCP.direct_step` hands them on (a cache).
     coupled_index : BlockIndex or None
         The one-block layout of iterated Coupled Torque's coupled model (made on first use).
     state_limits, full_limits : StateLimits or None
