@@ -216,7 +216,7 @@ def test_bench_peer_runs_and_writes_json(tmp_path, monkeypatch):
         monkeypatch.setattr(bench, name, value)
     out = tmp_path / "peer.json"
     printed = io.StringIO()
-    result = bench.run(duration=3 * bench.DT, out=out, progress=False, jit=False,
+    result = bench.run(duration=3 * bench.DT, out=out, progress=False, jit=False, rounds=2,
                        console=Console(file=printed, width=200))
     saved = json.loads(out.read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
@@ -228,6 +228,11 @@ def test_bench_peer_runs_and_writes_json(tmp_path, monkeypatch):
     for r in saved["rows"]:
         assert r["steps"] == 3 and np.isfinite(r["cost"]) and r["step_ms"]["median"] > 0
         assert r["cost_ratio"] == pytest.approx(r["cost"] / peer["cost"])
+        # every closed loop this short is fast: each controller ran in both rounds, the
+        # same closed loop (seeded), its statistics over both
+        assert r["rounds"] == 2 and len(r["step_ms_rounds"]) == 2 and not any(k.startswith("_") for k in r)
+        assert r["cost_rounds"][0] == pytest.approx(r["cost_rounds"][1], rel=1e-9)
+        assert min(r["step_ms_rounds"]) <= r["step_ms"]["max"] and r["step_ms"]["max"] >= max(r["step_ms_rounds"])
     m = saved["machine"]
     assert m["cpu_count"] >= 1 and m["versions"]["casadi"] == casadi.__version__
     assert "7-joint reach" in printed.getvalue() and "CasADi+IPOPT" in printed.getvalue()

@@ -1,7 +1,8 @@
 """The peer benchmark: slmpc against full nonlinear MPC (CasADi + IPOPT), acados
 SQP-RTI and a plain Taylor-LTV + OSQP MPC.
 
-Every controller runs the same closed loop in the same process, one after the other:
+Every controller runs the same closed loop in the same process, one after the other
+(the fast ones in several rounds):
 one of the tasks below, the plant integrated by RK4 (10 substeps per control period)
 on the same model the controllers use. Reported per controller: the per-step time
 (linearize + solve, or acados's preparation + feedback; median and p99) and each
@@ -56,7 +57,10 @@ The tasks (``--task``; each written into the JSON):
 
 Timing: on the wall clock (``step ms``), and the process's CPU time per step
 (``CPU ms``: steadier on a shared machine). Every controller first runs 3 untimed
-steps (JIT compilation, caches) and is then reset. One BLAS thread (see below). The
+steps (JIT compilation, caches) and is then reset. The controllers whose closed loop
+takes under ``ROUND_LIMIT_S`` run it ``--rounds`` times (default 3), each round in
+another order, and their statistics are over all those steps (each round's median in
+the JSON): the ratios then hold the machine's drift on both sides. One BLAS thread (see below). The
 machine, its load average and the package versions go in the JSON.
 
 Targets (the project's speed goals): slmpc >= 30x faster per step than CasADi + IPOPT with a
@@ -97,6 +101,7 @@ import numpy as np
 
 import slmpc
 from slmpc import reporting
+from slmpc._validate import positive_int
 from slmpc.errors import MissingDependencyError, unknown_option
 from slmpc.solvers import SOLVERS
 
@@ -122,6 +127,13 @@ WARMUP_STEPS = 3
 TARGET_SPEEDUP, TARGET_COST_RATIO = 30.0, 1.10
 TARGET_SPEEDUP_ACADOS, TARGET_COST_RATIO_ACADOS = 5.0, 1.05
 TARGET_SPEEDUP_LTV = 10.0
+#: closed loops per controller (the fast ones: see ``ROUND_LIMIT_S``); the speed of a
+#: shared VM drifts within a minute (acados's step read 1.0 and 1.45 ms in two runs
+#: minutes apart while slmpc's stayed put), and one loop per controller, one after the
+#: other, put that drift into the ratios
+ROUNDS = 3
+#: controllers whose first closed loop took longer than this [s] run once
+ROUND_LIMIT_S = 10.0
 PEER = "CasADi+IPOPT"
 PEER_JIT = "CasADi+IPOPT jit"
 PEER_ACADOS = "acados SQP-RTI"
@@ -304,15 +316,15 @@ def run_one(label, family, desc, factory, model, x0, x_goal, Q, R, duration, dt:
     for s in res.status:
         statuses[s] = statuses.get(s, 0) + 1
     iters = [r.iterations for r in ctrl.records]
+    raw = {"step_ms": step, "step_wall_ms": np.asarray(ctrl.wall[:n]) * 1e3,
+           "step_cpu_ms": np.asarray(ctrl.cpu[:n]) * 1e3, "linearize_ms": res.linearize_time * 1e3,
+           "solve_ms": res.solve_time * 1e3}
     row = {
         "label": label, "family": family, **desc,
         "build_s": float(getattr(ctrl, "build_time", build)),
         "steps": int(res.steps),
-        "step_ms": _stats(step),
-        "step_wall_ms": _stats(np.asarray(ctrl.wall[:n]) * 1e3),
-        "step_cpu_ms": _stats(np.asarray(ctrl.cpu[:n]) * 1e3),
-        "linearize_ms": _stats(res.linearize_time * 1e3),
-        "solve_ms": _stats(res.solve_time * 1e3),
+        **{key: _stats(values) for key, values in raw.items()},
+        "_raw": raw,
         "cost": float(res.cost),
         "final_position_error": res.final_position_error,
         "final_state_error": res.final_state_error,
@@ -324,9 +336,28 @@ def run_one(label, family, desc, factory, model, x0, x_goal, Q, R, duration, dt:
     }
     timings = getattr(ctrl.controller, "timings", None)
     if timings:  # acados: its own timers of each phase
-        row["acados_timers_ms"] = {key: _stats(np.array([t[key] for t in timings[:n]]) * 1e3)
-                                   for key in timings[0] if key != "status"}
+        row["_timers"] = {key: np.array([t[key] for t in timings[:n]]) * 1e3 for key in timings[0] if key != "status"}
+        row["acados_timers_ms"] = {key: _stats(values) for key, values in row["_timers"].items()}
         row["generated"] = bool(ctrl.controller.generated)
+    return row
+
+
+def merge_rounds(rounds: list[dict]) -> dict:
+    """One controller's row from its runs in several rounds: the timing statistics over
+    all their steps together, each round's median step beside them (``step_ms_rounds``),
+    the rest (cost, errors: the same closed loop each time) from the first; the raw
+    per-step arrays dropped."""
+    row = {key: value for key, value in rounds[0].items() if not key.startswith("_")}
+    if "_raw" not in rounds[0]:
+        return row
+    for key in rounds[0]["_raw"]:
+        row[key] = _stats(np.concatenate([r["_raw"][key] for r in rounds]))
+    if "_timers" in rounds[0]:
+        row["acados_timers_ms"] = {key: _stats(np.concatenate([r["_timers"][key] for r in rounds]))
+                                   for key in rounds[0]["_timers"]}
+    row["rounds"] = len(rounds)
+    row["step_ms_rounds"] = [r["step_ms"]["median"] for r in rounds]
+    row["cost_rounds"] = [r["cost"] for r in rounds]
     return row
 
 
@@ -442,7 +473,7 @@ def _blas_limits(threads: int):
 
 def run(quick: bool = False, duration: float | None = None, out: str | Path | None = None,
         progress: bool = True, peer_free: bool = False, jit: bool | None = None, console=None,
-        task_name: str = "zigzag", acados_full: bool = False) -> dict:
+        task_name: str = "zigzag", acados_full: bool = False, rounds: int = ROUNDS) -> dict:
     """Run the peer benchmark, write its JSON, print its table; return the result.
 
     Parameters
@@ -467,7 +498,12 @@ def run(quick: bool = False, duration: float | None = None, out: str | Path | No
         A key of ``TASKS``.
     acados_full : bool
         Also run acados with full condensing (``FULL_CONDENSING_HPIPM``).
+    rounds : int
+        Closed loops of each controller whose first one took at most ``ROUND_LIMIT_S``
+        seconds (the rounds after the first in rotating orders; the statistics are over
+        all their steps, each round's median in ``step_ms_rounds``).
     """
+    rounds = positive_int(rounds, "rounds")
     from slmpc.peers.casadi_nmpc import import_casadi
 
     if task_name not in TASKS:
@@ -480,7 +516,7 @@ def run(quick: bool = False, duration: float | None = None, out: str | Path | No
         jit = not quick and spec.thesis_controllers and shutil.which("cc") is not None
     plan = controllers(model, Q, R, peer_free=peer_free, jit=jit, spec=spec, acados_full=acados_full)
     info = machine_info()
-    rows = []
+    runs: dict[str, list[dict]] = {label: [] for label, *_ in plan}
     limits = _blas_limits(BLAS_THREADS)
     info["blas_threads"] = BLAS_THREADS
     try:
@@ -488,11 +524,26 @@ def run(quick: bool = False, duration: float | None = None, out: str | Path | No
                 bar.task("controllers", len(plan)):
             for label, family, desc, factory in plan:
                 bar.update(description=label)
-                rows.append(run_one(label, family, desc, factory, model, x0, x_goal, Q, R, duration, dt=spec.dt))
+                runs[label].append(run_one(label, family, desc, factory, model, x0, x_goal, Q, R, duration,
+                                           dt=spec.dt))
                 bar.advance()
+        # the fast controllers again, each round in another order, so that a drift of the
+        # shared machine's speed falls on all of them alike (the slow peers, whose ratios
+        # are large, run once)
+        again = [entry for entry in plan if "wall_s" in runs[entry[0]][0] and runs[entry[0]][0]["wall_s"] <= ROUND_LIMIT_S]
+        for r in range(1, rounds if again else 1):
+            shift = r % len(again)
+            with reporting.Progress(progress, transient=True, console=console) as bar, \
+                    bar.task(f"round {r + 1} of {rounds}", len(again)):
+                for label, family, desc, factory in again[shift:] + again[:shift]:
+                    bar.update(description=label)
+                    runs[label].append(run_one(label, family, desc, factory, model, x0, x_goal, Q, R, duration,
+                                               dt=spec.dt))
+                    bar.advance()
     finally:
         if limits is not None:
             limits.restore_original_limits()
+    rows = [merge_rounds(runs[label]) for label, *_ in plan]
     compare(rows)
     info["load_average_end"] = reporting.load_average()
     steps = _measured(rows)[0]["steps"]
@@ -531,9 +582,12 @@ def main(argv=None) -> int:
     parser.add_argument("--no-jit", dest="jit", action="store_false", help="skip the JIT-compiled peer")
     parser.add_argument("--acados-full", action="store_true", help="also run acados with full condensing")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--rounds", type=int, default=ROUNDS,
+                        help=f"closed loops of each fast controller, in rotating orders (default {ROUNDS})")
     args = parser.parse_args(argv)
     run(quick=args.quick, duration=args.duration, out=args.out, progress=not args.no_progress,
-        peer_free=args.peer_free, jit=args.jit, task_name=args.task, acados_full=args.acados_full)
+        peer_free=args.peer_free, jit=args.jit, task_name=args.task, acados_full=args.acados_full,
+        rounds=args.rounds)
     return 0
 
 
