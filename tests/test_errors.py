@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -120,13 +122,16 @@ def test_failed_solve_falls_back_to_a_finite_bounded_input():
     assert np.all(np.isfinite(u2)) and np.all(np.abs(u2) <= 10)
 
 
-def test_finiteness_checks_by_the_sum_still_see_every_entry():
-    """``as_state``/``as_array`` test a sum first: an overflowing sum of finite entries is
-    still accepted, and NaN, inf and an inf - inf pair are still refused."""
+def test_finiteness_checks_see_every_entry():
+    """``as_state``/``as_array``: finite entries whose sum overflows are accepted (a test by
+    the sum would refuse them), and NaN, inf and an inf - inf pair are refused, without a
+    NumPy warning."""
     from slmpc._validate import as_array, as_state
 
     big = np.array([1e308, 1e308, -1e308])
-    np.testing.assert_array_equal(as_state(big, "x", 3), big)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(as_state(big, "x", 3), big)
     np.testing.assert_array_equal(as_array(big, "x_goal", (3,)), big)
     for bad in ([0.0, np.nan, 1.0], [np.inf, 0.0, 0.0], [np.inf, -np.inf, 0.0]):
         with pytest.raises(NonFiniteStateError, match="x holds non-finite values"):

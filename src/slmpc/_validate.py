@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-import math
 import numbers
 
 import numpy as np
@@ -74,7 +73,7 @@ def as_array(value, name: str, shape: tuple[int, ...] | None = None) -> np.ndarr
         ) from None
     if shape is not None and arr.shape != tuple(shape):
         raise ShapeError(f"{name} has shape {arr.shape}, expected {tuple(shape)}")
-    if not _finite(arr):
+    if not np.isfinite(arr).all():  # the method: np.all's dispatch costs as much as the test
         raise ParameterError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
@@ -89,16 +88,9 @@ def as_state(x, name: str, nx: int) -> np.ndarray:
         raise ArgumentTypeError(f"{name} must be an array of numbers, got {type(x).__name__}") from None
     if arr.shape != (nx,):
         raise ShapeError(f"{name} has shape {arr.shape}, expected ({nx},) for a state of dimension {nx}")
-    if not _finite(arr):
+    if not np.isfinite(arr).all():
         raise NonFiniteStateError(f"{name} holds non-finite values: {arr.tolist()}")
     return arr
-
-
-def _finite(arr: np.ndarray) -> bool:
-    """Whether every entry is finite: a finite sum says so (NaN and inf propagate) for less
-    than the elementwise test costs; only a sum that is not finite (one of them, or an
-    overflow of finite entries) needs that test."""
-    return math.isfinite(arr.sum()) or bool(np.isfinite(arr).all())
 
 
 def per_joint(value, name: str, n: int, *, default=None, positive=False, nonnegative=False) -> np.ndarray:

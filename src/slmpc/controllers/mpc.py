@@ -50,7 +50,7 @@ import time
 
 import numpy as np
 
-from .._validate import _finite, as_array, as_state, checked_keywords, positive_float, positive_int
+from .._validate import as_array, as_state, checked_keywords, positive_float, positive_int
 from ..errors import (ArgumentTypeError, NonFiniteModelError, NonFiniteStateError, ParameterError, SolverError,
                       unknown_keyword, unknown_option)
 from ..models.base import Model
@@ -411,7 +411,7 @@ class MPC:
         if result is not None:
             # np.clip's own semantics (NaN kept, bounds u_min <= u_max), without its dispatch
             u = np.minimum(np.maximum(result.u0, self.ocp.u_min), self.ocp.u_max)
-            if result.success and _finite(u):
+            if result.success and np.isfinite(u).all():
                 self.last_result = result
                 return self._finish(u, result, result.status, result.message, t0, t1, x)
             failure = (f"solver {self.solver_name!r} status {str(result.status)!r}: {result.message}"

@@ -420,7 +420,7 @@ class OCP:
         same numbers as the problem's, or ``None`` where the step needs
         :meth:`transcribe`: the nonlinear model, iterated Coupled Torque, joint limits,
         a linearization along the trajectory, and whatever the compiled step model
-        declines (:meth:`_step_model_compiled`; the NumPy path then names the
+        declines (``_step_model_compiled``; the NumPy path then names the
         failure). It leaves ``data.factorization`` as :meth:`transcribe` does and
         ``data.step_model`` empty: an estimator that predicts with the block model
         (``CoupledTorqueKalman``) needs :meth:`transcribe`.
