@@ -37,6 +37,58 @@ def test_condensed_cost_equals_the_rollout():
                                rtol=1e-10)
 
 
+@pytest.mark.parametrize("moving", [False, True])
+@pytest.mark.parametrize("H, S", [(9, 3), (10, 10), (7, 1)])
+def test_compiled_condensing_and_rollout_equal_numpy(H, S, moving):
+    """``condense_ltv`` and ``rollout_ltv`` against ``LTVProblem.condense`` and
+    ``rollout`` (the NumPy reference), with fixed and moving references, uneven and
+    one-step segments; and the condensed cost against the compiled rollout."""
+    from slmpc.solvers import _qp_kernels as kernels
+
+    rng = np.random.default_rng(H + S + moving)
+    problem = _random_ltv(rng, H=H, S=S)
+    if moving:
+        problem.x_path = rng.standard_normal((1, H + 1, problem.nx))
+        problem.u_path = rng.standard_normal((1, H, problem.nu))
+    arrays = (problem.As, problem.Bs, problem.cs, problem.x0[0], problem.x_refs[0], problem.u_refs[0], problem.Q[0],
+              problem.R[0], problem.Q_f[0], problem.seg)
+    P, q, const = kernels.condense_ltv(*arrays, S)
+    P_ref, q_ref, const_ref = problem.condense()
+    np.testing.assert_allclose(P, P_ref, rtol=1e-12, atol=1e-12 * np.abs(P_ref).max())
+    np.testing.assert_allclose(q, q_ref, rtol=1e-12, atol=1e-12 * np.abs(q_ref).max())
+    assert const == pytest.approx(const_ref, rel=1e-12)
+    np.testing.assert_array_equal(P, P.T)
+    U = rng.uniform(-1, 1, (S, problem.nu))
+    cost, X = kernels.rollout_ltv(*arrays, U)
+    cost_ref, X_ref = problem.rollout(U[None, None])
+    np.testing.assert_allclose(X, X_ref[:, 0, 0], rtol=1e-12, atol=1e-12)
+    assert cost == pytest.approx(cost_ref[0, 0], rel=1e-12)
+    z = U.reshape(-1)
+    assert 0.5 * z @ P @ z + q @ z + const == pytest.approx(cost, rel=1e-10)
+
+
+def test_compiled_trajectory_step_equals_numpy():
+    """The trajectory-linearized QP step with the compiled kernels and with ``jit=False``
+    (NumPy condensing, box QP and rollout) over a closed loop: the same commands."""
+    model = _arm(4)
+    x0, goal = np.concatenate([np.full(4, -0.3), np.zeros(4)]), np.concatenate([np.full(4, 0.2), np.zeros(4)])
+    options = dict(dt=0.01, horizon=20, segments=5, Q=[100.0] * 4 + [1.0] * 4, R=0.01, linearize_along="trajectory",
+                   u_min=-0.1, u_max=0.3)
+    fast = slmpc.MPC(model, linearization="taylor", solver="qp", **options)
+    numpy = slmpc.MPC(model, linearization="taylor", solver="qp", jit=False, **options)
+    plant = slmpc.simulation.Plant(model, x0)
+    bounded = 0
+    for _ in range(40):
+        u = fast.step(plant.x, goal)
+        np.testing.assert_allclose(u, numpy.step(plant.x, goal), rtol=0, atol=1e-9)
+        a, b = fast.last_result, numpy.last_result
+        assert a.iterations == b.iterations and a.cost == pytest.approx(b.cost, rel=1e-9)
+        np.testing.assert_allclose(a.x_pred, b.x_pred, rtol=0, atol=1e-9)
+        bounded += bool(np.any(np.isclose(a.u, 0.3)) or np.any(np.isclose(a.u, -0.1)))
+        plant.step(u, 0.01)
+    assert "along the trajectory" in fast.records[-1].message and bounded  # the LTV step, bounds met
+
+
 def test_constant_matrices_give_the_time_invariant_problem():
     model = _arm(3)
     x = np.concatenate([np.full(3, -0.2), 0.1 * np.ones(3)])

@@ -887,6 +887,132 @@ def rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
     return cost, X.transpose(1, 0, 2).copy()
 
 
+# ----------------------------------------------------------------------------------------
+# a step linearized along a trajectory (one block, a model per prediction step)
+@njit(cache=True, fastmath=FASTMATH)
+def condense_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
+    """:meth:`slmpc.problem.ltv.LTVProblem.condense` compiled: ``(P (n, n), q (n,),
+    const)`` of ``1/2 z'P z + q'z + const``, ``n = S nu``, by the same forward recursion
+    (``G_{k+1} = A_k G_k + B_k E_seg(k)``, ``f_{k+1} = A_k f_k + c_k``), each product
+    over the columns of the segments begun so far only (the others of ``G`` are zero).
+
+    Parameters
+    ----------
+    As : (H, nx, nx); Bs : (H, nx, nu); cs : (H, nx) arrays
+    x0 : (nx,) array
+    x_ref : (K, nx) array, ``K`` 1 or ``H + 1``; u_ref : (K, nu) array, ``K`` 1 or ``H``
+    Q, Q_f : (nx, nx) arrays; R : (nu, nu) array
+    seg : (H,) int array, non-decreasing; segments : int
+    """
+    H, nx, nu = Bs.shape
+    n = segments * nu
+    G, Gn, WG = np.zeros((nx, n)), np.zeros((nx, n)), np.empty((nx, n))
+    f, fn, e = x0.copy(), np.empty(nx), np.empty(nx)
+    P, q = np.zeros((n, n)), np.zeros(n)
+    const = 0.0
+    active = 0  # G's columns that may be nonzero: the inputs of the segments begun
+    for k in range(H + 1):
+        W = Q_f if k == H else Q
+        kx = min(k, x_ref.shape[0] - 1)
+        for a in range(nx):
+            e[a] = f[a] - x_ref[kx, a]
+        for a in range(nx):
+            acc = 0.0
+            for b in range(nx):
+                acc += W[a, b] * e[b]
+            const += e[a] * acc
+        if active:  # the state's cost in the inputs: 2 G'WG (upper triangle), 2 (WG)'e
+            for a in range(nx):
+                for col in range(active):
+                    WG[a, col] = 0.0
+                for b in range(nx):
+                    w = W[a, b]
+                    if w != 0.0:
+                        for col in range(active):
+                            WG[a, col] += w * G[b, col]
+            for i in range(active):
+                for j in range(i, active):
+                    acc = 0.0
+                    for a in range(nx):
+                        acc += G[a, i] * WG[a, j]
+                    P[i, j] += 2.0 * acc
+                acc = 0.0
+                for a in range(nx):
+                    acc += WG[a, i] * e[a]
+                q[i] += 2.0 * acc
+        if k == H:
+            break
+        s = seg[k]
+        ku = min(k, u_ref.shape[0] - 1)
+        off = s * nu
+        for a in range(nu):
+            acc = 0.0
+            for b in range(nu):
+                P[off + a, off + b] += 2.0 * R[a, b] if a <= b else 0.0
+                acc += R[a, b] * u_ref[ku, b]
+            q[off + a] -= 2.0 * acc
+            const += u_ref[ku, a] * acc
+        begun = max(active, off + nu)
+        for a in range(nx):
+            for col in range(begun):
+                Gn[a, col] = 0.0
+            for b in range(nx):
+                w = As[k, a, b]
+                if w != 0.0:
+                    for col in range(active):
+                        Gn[a, col] += w * G[b, col]
+            for i in range(nu):
+                Gn[a, off + i] += Bs[k, a, i]
+            acc = cs[k, a]
+            for b in range(nx):
+                acc += As[k, a, b] * f[b]
+            fn[a] = acc
+        G, Gn = Gn, G
+        f, fn = fn, f
+        active = begun
+    for i in range(n):
+        for j in range(i):
+            P[i, j] = P[j, i]
+    return P, q, const
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def rollout_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
+    """:meth:`slmpc.problem.ltv.LTVProblem.rollout` of one candidate ``U (S, nu)``
+    compiled: ``(cost, X (H + 1, nx))`` (arguments as :func:`condense_ltv`)."""
+    H, nx, nu = Bs.shape
+    X = np.empty((H + 1, nx))
+    for a in range(nx):
+        X[0, a] = x0[a]
+    e, v = np.empty(nx), np.empty(nu)
+    cost = 0.0
+    for k in range(H + 1):
+        W = Q_f if k == H else Q
+        kx = min(k, x_ref.shape[0] - 1)
+        for a in range(nx):
+            e[a] = X[k, a] - x_ref[kx, a]
+        for a in range(nx):
+            for b in range(nx):
+                cost += e[a] * W[a, b] * e[b]
+        if k == H:
+            break
+        s = seg[k]
+        ku = min(k, u_ref.shape[0] - 1)
+        for a in range(nu):
+            v[a] = U[s, a] - u_ref[ku, a]
+        for a in range(nu):
+            for b in range(nu):
+                cost += v[a] * R[a, b] * v[b]
+        for a in range(nx):
+            acc = cs[k, a]
+            for b in range(nx):
+                acc += As[k, a, b] * X[k, b]
+            for b in range(nu):
+                acc += Bs[k, a, b] * U[s, b]
+            X[k + 1, a] = acc
+    return cost, X
+
+
 @njit(cache=True, fastmath=FASTMATH)
 def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, inputs, seg, segments, nx, nu,
                  z0, eps_abs, eps_rel, max_iter):

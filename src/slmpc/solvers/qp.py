@@ -597,7 +597,14 @@ class QPSolver(Solver):
         """A step linearized along a trajectory (:class:`~slmpc.problem.LTVProblem`):
         condensed by its forward recursion, solved by the batched box QP (one block)."""
         S, nu = problem.segments, problem.nu
-        P, q, const = problem.condense()
+        jit = self._use_jit()
+        if jit:  # compiled: NumPy's fifty small products per step cost milliseconds
+            kernels = _kernels()
+            arrays = (problem.As, problem.Bs, problem.cs, problem.x0[0], problem.x_refs[0], problem.u_refs[0],
+                      problem.Q[0], problem.R[0], problem.Q_f[0], problem.seg)
+            P, q, const = kernels.condense_ltv(*arrays, S)
+        else:
+            P, q, const = problem.condense()
         lo, hi = np.tile(problem.lo, (1, S)), np.tile(problem.hi, (1, S))
         if warm is not None and self.warm_start and np.shape(warm) == (1, S, nu) and np.all(np.isfinite(warm)):
             z0 = np.asarray(warm, dtype=float).reshape(1, S * nu)
@@ -607,12 +614,15 @@ class QPSolver(Solver):
             return self._failed(problem, z0, "solver_failed", "the condensed QP holds non-finite values", t0,
                                 {"backend": "ltv"})
         eps = self.tolerances("batched")
-        z, block_iterations, codes, residual = box_qp(P[None], q[None], lo, hi, np.clip(z0, lo, hi), *eps,
-                                                      self.max_iter)
+        qp = kernels.box_qp_blocks if jit else box_qp
+        z, block_iterations, codes, residual = qp(P[None], q[None], lo, hi, np.clip(z0, lo, hi), *eps, self.max_iter)
         iterations, status, success, message = _batched_outcome(block_iterations, codes, S * nu)
         z = np.clip(z, lo, hi)
         U = z.reshape(S, nu)
-        cost, x_pred = problem.predict(U[None])
+        if jit and problem.state_limits is None:
+            cost, x_pred = kernels.rollout_ltv(*arrays, U)
+        else:
+            cost, x_pred = problem.predict(U[None])
         info = {"backend": "ltv", "residual": float(residual.max()), "block_iterations": block_iterations}
         return SolveResult(u=U, cost=cost, status=status, message=f"{message} (linearized along the trajectory)",
                            iterations=iterations, solve_time=time.perf_counter() - t0, x_pred=x_pred,
