@@ -64,6 +64,20 @@ def _add_gradient_sensitivity(Mj, G, X, ncol):
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def _weighted_columns(W, G, rows, ncol, out):
+    """``out[:rows, :ncol] = W[:rows, :rows] G[:rows, :ncol]``, in axpy order, the zeros of
+    ``W`` (a diagonal weight) skipped."""
+    for a in range(rows):
+        for col in range(ncol):
+            out[a, col] = 0.0
+        for b in range(rows):
+            w = W[a, b]
+            if w != 0.0:
+                for col in range(ncol):
+                    out[a, col] += w * G[b, col]
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def _segment_workspace(seg, segments, ns, nb):
     """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
     segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
@@ -235,14 +249,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
                 for b in range(ns):
                     Mj[off + a, b] += 2.0 * MA[ns + a, b]
         # WG = Mxx G (ns x ncol); P += 2 G' Mxx G (upper), 2 G' Mxu at the segment's columns
-        for a in range(ns):
-            for col in range(ncol):
-                WG[a, col] = 0.0
-            for b in range(ns):
-                w = My[a, b]
-                if w != 0.0:
-                    for col in range(ncol):
-                        WG[a, col] += w * G[b, col]
+        _weighted_columns(My, G, ns, ncol, WG)
         for a in range(ns):
             for col in range(ncol):
                 gac = G[a, col]
@@ -291,13 +298,7 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             acc += Q_f[a, b] * f[b]
         Wf[a] = acc
         const += f[a] * acc
-        for col in range(n):
-            WG[a, col] = 0.0
-        for b in range(ns):
-            w = Q_f[a, b]
-            if w != 0.0:
-                for col in range(n):
-                    WG[a, col] += w * G[b, col]
+    _weighted_columns(Q_f, G, ns, n, WG)
     for a in range(ns):
         wfa = 2.0 * Wf[a]
         for col in range(n):
@@ -922,14 +923,7 @@ def condense_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
                 acc += W[a, b] * e[b]
             const += e[a] * acc
         if active:  # the state's cost in the inputs: 2 G'WG (upper triangle), 2 (WG)'e
-            for a in range(nx):
-                for col in range(active):
-                    WG[a, col] = 0.0
-                for b in range(nx):
-                    w = W[a, b]
-                    if w != 0.0:
-                        for col in range(active):
-                            WG[a, col] += w * G[b, col]
+            _weighted_columns(W, G, nx, active, WG)
             for i in range(active):
                 for j in range(i, active):
                     acc = 0.0
