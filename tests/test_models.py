@@ -124,6 +124,44 @@ def test_batched_dynamics_equal_single_calls(any_model, rng):
     np.testing.assert_allclose(any_model.dynamics_batch(X, U), single, atol=1e-12)
 
 
+def test_taylor_terms_along_equal_single_calls(any_model, rng):
+    """``taylor_terms_along`` (compiled on the planar chains, bare and under the inner PD)
+    against ``taylor_terms`` point by point, at random points and at points whose PD
+    torque is clipped (the kernel declines those: they take the reference path)."""
+    model = any_model
+    X = np.array([random_state(model, rng, 0.7) for _ in range(6)])
+    U = np.array([random_input(model, rng) for _ in range(6)])
+    from slmpc.models.inner_pd import InnerPD
+
+    if isinstance(model, InnerPD):  # commands far from the angles: the PD's torque meets its bounds
+        U[:2] = np.asarray(model.u_max, dtype=float)
+        X[:2, : model.n] = -np.asarray(model.u_max, dtype=float)
+    f, A, B = model.taylor_terms_along(X, U)
+    assert f.shape == (6, model.nx) and A.shape == (6, model.nx, model.nx) and B.shape == (6, model.nx, model.nu)
+    for k in range(6):
+        for got, want in zip((f[k], A[k], B[k]), model.taylor_terms(X[k], U[k])):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
+
+
+def test_taylor_terms_along_take_the_reference_where_the_pd_torque_is_clipped(rng):
+    """Under torque bounds the compiled batch declines the points whose PD torque is
+    clipped; those take ``taylor_terms`` (numerical derivatives through the clip)."""
+    from slmpc.models._chain_taylor import chain_taylor_along
+
+    arm = slmpc.robots.planar_chain(3, tau_max=100.0)
+    model = slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0)
+    X = np.array([random_state(model, rng, 0.3) for _ in range(5)])
+    X[:, 3:] = 0.0  # at rest: the torque is K_p (u - q) + g(q), |g| < 50 N m
+    U = X[:, :3] + np.array([[0.0], [0.0], [10.0], [-10.0], [12.0]])  # the last three: |K_p (u - q)| >= 200 N m
+    ok = chain_taylor_along(arm._M, arm._mu, arm.inertia, arm.friction, arm.g, X, U, model.kp, model.kd,
+                            model._g_hat_arm is arm, arm.u_min, arm.u_max)[3]
+    assert ok[:2].all() and not ok[2:].any()
+    f, A, B = model.taylor_terms_along(X, U)
+    for k in range(5):
+        for got, want in zip((f[k], A[k], B[k]), model.taylor_terms(X[k], U[k])):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
+
+
 def test_equilibrium_input_holds_the_goal(any_model, rng):
     x_goal = goal_of(any_model, rng)
     u = any_model.equilibrium_input(x_goal)

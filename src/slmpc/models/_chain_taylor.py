@@ -133,3 +133,19 @@ def chain_taylor(M, mu, inertia, friction, gravity, q, qd, u, kp, kd, compensate
             Jx[n + a, n + b] = -rest[a, n + b]
             Ju[n + a, b] = rest[a, 2 * n + b] * (kp[b] if pd else 1.0)
     return f, Jx, Ju, True
+
+
+@njit(cache=True)
+def chain_taylor_along(M, mu, inertia, friction, gravity, X, U, kp, kd, compensate, tau_min, tau_max):
+    """:func:`chain_taylor` at each of ``K`` points, ``X (K, 2n)``, ``U (K, n)``: ``(f (K,
+    2n), Jx (K, 2n, 2n), Ju (K, 2n, n), ok (K,))``, ``ok[k]`` as there and also False where
+    the point's terms are not finite (the caller takes its reference path there)."""
+    K, n = U.shape
+    f, Jx, Ju = np.empty((K, 2 * n)), np.empty((K, 2 * n, 2 * n)), np.empty((K, 2 * n, n))
+    ok = np.zeros(K, dtype=np.bool_)
+    for k in range(K):
+        fk, Jxk, Juk, okk = chain_taylor(M, mu, inertia, friction, gravity, X[k, :n].copy(), X[k, n:].copy(),
+                                         U[k].copy(), kp, kd, compensate, tau_min, tau_max)
+        f[k], Jx[k], Ju[k] = fk, Jxk, Juk
+        ok[k] = okk and np.isfinite(fk.sum() + Jxk.sum() + Juk.sum())
+    return f, Jx, Ju, ok

@@ -168,6 +168,23 @@ class Model(ABC):
         Jx, Ju = self.jacobian(x, u)
         return np.asarray(self.dynamics(x, u), dtype=float), Jx, Ju
 
+    def taylor_terms_along(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`taylor_terms` at each of ``K`` points ``X (K, nx)``, ``U (K, nu)``, stacked:
+        ``(f (K, nx), df/dx (K, nx, nx), df/du (K, nx, nu))``, the linearization along a
+        trajectory (``linearize_along="trajectory"``). Default: one call per point; models
+        with a compiled form make them in one call."""
+        terms = [self.taylor_terms(x, u) for x, u in zip(X, U)]
+        return tuple(np.array([t[i] for t in terms], dtype=float) for i in range(3))
+
+    def _taylor_terms_fill(self, X, U, terms):
+        """``terms = (f, Jx, Ju, ok)`` of a compiled :meth:`taylor_terms_along`, with the
+        points its kernel declined (``ok`` False: a clipped torque, a non-finite point)
+        made by :meth:`taylor_terms`, the reference path."""
+        f, Jx, Ju, ok = terms
+        for k in np.flatnonzero(~ok):
+            f[k], Jx[k], Ju[k] = self.taylor_terms(X[k], U[k])
+        return f, Jx, Ju
+
     def _jacobian_batched(self, x: np.ndarray, u: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         """The central differences of :meth:`jacobian` in one call of the vectorized
         dynamics (every perturbed state and input stacked)."""

@@ -141,6 +141,23 @@ class InnerPD(Model):
             dtau_dx[:, :n] += self._g_hat_arm.gravity_jacobian(q)
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
+    def taylor_terms_along(self, X, U):
+        """:meth:`~slmpc.models.base.Model.taylor_terms_along` in one compiled call on a
+        planar chain (the case of :meth:`taylor_terms`'s kernel; its other paths at the
+        points the kernel declines)."""
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        n = self.n
+        own = self._g_hat_arm is self.arm
+        if type(self.arm).jacobian is Model.jacobian or type(self.arm) not in _CHAIN_KERNEL_TYPES \
+                or not (own or self._g_hat_arm is None) or X.ndim != 2 or X.shape[1:] != (2 * n,) \
+                or U.shape != (len(X), n):
+            return super().taylor_terms_along(X, U)
+        from ._chain_taylor import chain_taylor_along
+
+        arm = self.arm
+        return self._taylor_terms_fill(X, U, chain_taylor_along(arm._M, arm._mu, arm.inertia, arm.friction, arm.g, X,
+                                                                U, self.kp, self.kd, own, arm.u_min, arm.u_max))
+
     def taylor_terms(self, x, u):
         """``(f, df/dx, df/du)`` by the chain rule of :meth:`jacobian` on the arm's
         ``taylor_terms`` at the PD torque (one compiled call for a planar chain);

@@ -351,6 +351,19 @@ class PlanarChain(RigidArm):
                 return f, Jx, Ju
         return super().taylor_terms(x, u)
 
+    def taylor_terms_along(self, X, U):
+        """:meth:`~slmpc.models.base.Model.taylor_terms_along` in one compiled call for the
+        classes of :meth:`taylor_terms` (its reference path at the points it declines)."""
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        n = self.n
+        if type(self) not in _CHAIN_KERNEL_TYPES or X.ndim != 2 or X.shape[1:] != (2 * n,) or U.shape != (len(X), n):
+            return super().taylor_terms_along(X, U)
+        from ._chain_taylor import chain_taylor_along
+
+        return self._taylor_terms_fill(X, U, chain_taylor_along(self._M, self._mu, self.inertia, self.friction, self.g,
+                                                                X, U, _NO_GAINS, _NO_GAINS, False, self.u_min,
+                                                                self.u_max))
+
     def joint_positions(self, q) -> np.ndarray:
         """Cartesian positions of the base, each joint and the tip: ``(..., n + 1, 2)``."""
         th = self._theta(np.asarray(q, dtype=float))

@@ -472,16 +472,15 @@ class OCP:
         steps = U[seg]  # (H, nu): the last plan's input at each of its steps
         points = np.vstack([x[None], x_pred[2:H + 1], x_pred[H:H + 1]])[:H]  # shifted, the last repeated
         inputs = np.vstack([steps[1:], steps[-1:]])
-        A = np.empty((H, nx, nx))
-        B = np.empty((H, nx, nu))
-        c = np.empty((H, nx))
-        for k in range(H):
-            if self.linearization == "taylor":
-                f, A[k], B[k] = self.model.taylor_terms(points[k], inputs[k])
-                c[k] = f - A[k] @ points[k] - B[k] @ inputs[k]
-            else:
+        if self.linearization == "taylor":  # every point's terms at once (Model.taylor_terms_along)
+            f, A, B = (np.asarray(t, dtype=float) for t in self.model.taylor_terms_along(points, inputs))
+            c = f - np.einsum("kij,kj->ki", A, points) - np.einsum("kij,kj->ki", B, inputs)
+        else:
+            A, B, c = np.empty((H, nx, nx)), np.empty((H, nx, nu)), np.empty((H, nx))
+            for k in range(H):
                 A[k], B[k], c[k] = self.model.factorized(points[k])
-            if disturbance is not None:
+        if disturbance is not None:
+            for k in range(H):
                 c[k] = c[k] + self.model.joint_force_input(points[k]) @ disturbance
         require_finite("the linearization along the trajectory", A=A, B=B, c=c)
         Ad, Bd, cd = DISCRETIZATIONS[self.discretization](A, B, c, self.dt)
