@@ -143,6 +143,26 @@ def test_taylor_terms_along_equal_single_calls(any_model, rng):
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
 
 
+def test_factorized_along_equal_single_calls(any_model, rng):
+    """``factorized_along`` (compiled on the planar chains, bare and under the inner PD)
+    against ``factorized`` state by state; a non-finite state takes the per-state path."""
+    model = any_model
+    X = np.array([random_state(model, rng, 0.7) for _ in range(5)])
+    for states in (X, np.vstack([X, np.full((1, model.nx), np.nan)])):
+        with np.errstate(all="ignore"):
+            try:
+                want = [model.factorized(x) for x in states]
+            except Exception as exc:  # a model that refuses the NaN state refuses it along a path too
+                with pytest.raises(type(exc)):
+                    model.factorized_along(states)
+                continue
+            A, B, c = model.factorized_along(states)
+        assert A.shape == (len(states), model.nx, model.nx) and B.shape == (len(states), model.nx, model.nu)
+        for k, (Ak, Bk, ck) in enumerate(want):
+            for got, ref in zip((A[k], B[k], c[k]), (Ak, Bk, ck)):
+                np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * max(1.0, np.nanmax(np.abs(ref), initial=0)))
+
+
 def test_taylor_terms_along_take_the_reference_where_the_pd_torque_is_clipped(rng):
     """Under torque bounds the compiled batch declines the points whose PD torque is
     clipped; those take ``taylor_terms`` (numerical derivatives through the clip)."""

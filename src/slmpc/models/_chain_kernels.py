@@ -176,3 +176,17 @@ def chain_factorized_pd(M, mu, inertia, friction, gravity, x, kp, kd, compensate
             A[n + i, n + j] = -DC[i, j] - Dinv[i, j] * kd[j]
             B[n + i, j] = Dinv[i, j] * kp[j]
     return A, B, c
+
+
+@njit(cache=True)
+def chain_factorized_along(M, mu, inertia, friction, gravity, X, kp, kd, pd, compensate):
+    """:func:`chain_factorized` (``pd`` False) or :func:`chain_factorized_pd` at each of
+    ``K`` finite points ``X (K, 2n)``: ``(A (K, 2n, 2n), B (K, 2n, n), c (K, 2n))``."""
+    K, n = X.shape[0], M.shape[0]
+    A, B, c = np.empty((K, 2 * n, 2 * n)), np.empty((K, 2 * n, n)), np.empty((K, 2 * n))
+    for k in range(K):
+        if pd:
+            A[k], B[k], c[k] = chain_factorized_pd(M, mu, inertia, friction, gravity, X[k].copy(), kp, kd, compensate)
+        else:
+            A[k], B[k], c[k] = chain_factorized(M, mu, inertia, friction, gravity, X[k, :n].copy(), X[k, n:].copy())
+    return A, B, c

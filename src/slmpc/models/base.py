@@ -176,6 +176,13 @@ class Model(ABC):
         terms = [self.taylor_terms(x, u) for x, u in zip(X, U)]
         return tuple(np.array([t[i] for t in terms], dtype=float) for i in range(3))
 
+    def factorized_along(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`factorized` at each of ``K`` states ``X (K, nx)``, stacked: ``(A (K, nx, nx),
+        B (K, nx, nu), c (K, nx))``, Fixed State along a trajectory. Default: one call per
+        state; models with a compiled form make them in one call."""
+        terms = [self.factorized(x) for x in X]
+        return tuple(np.array([t[i] for t in terms], dtype=float) for i in range(3))
+
     def _taylor_terms_fill(self, X, U, terms):
         """``terms = (f, Jx, Ju, ok)`` of a compiled :meth:`taylor_terms_along`, with the
         points its kernel declined (``ok`` False: a clipped torque, a non-finite point)

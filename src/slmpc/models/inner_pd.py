@@ -141,6 +141,19 @@ class InnerPD(Model):
             dtau_dx[:, :n] += self._g_hat_arm.gravity_jacobian(q)
         return Jx_arm + Ju_arm @ dtau_dx, Ju_arm * self.kp
 
+    def factorized_along(self, X):
+        """:meth:`~slmpc.models.base.Model.factorized_along` in one compiled call where
+        :meth:`factorized` has its compiled form (a planar chain, finite states)."""
+        X = np.asarray(X, dtype=float)
+        if not self._compiled or type(self.arm) not in _CHAIN_KERNEL_TYPES or X.ndim != 2 \
+                or X.shape[1:] != (2 * self.n,) or not np.isfinite(X).all():
+            return super().factorized_along(X)
+        from ._chain_kernels import chain_factorized_along
+
+        arm = self.arm
+        return chain_factorized_along(arm._M, arm._mu, arm.inertia, arm.friction, arm.g, X, self.kp, self.kd, True,
+                                      self._g_hat_arm is not None)
+
     def taylor_terms_along(self, X, U):
         """:meth:`~slmpc.models.base.Model.taylor_terms_along` in one compiled call on a
         planar chain (the case of :meth:`taylor_terms`'s kernel; its other paths at the

@@ -351,6 +351,18 @@ class PlanarChain(RigidArm):
                 return f, Jx, Ju
         return super().taylor_terms(x, u)
 
+    def factorized_along(self, X):
+        """:meth:`~slmpc.models.base.Model.factorized_along` in one compiled call for the
+        classes of :meth:`factorized` (a non-finite state: one call per state, as there)."""
+        X = np.asarray(X, dtype=float)
+        if type(self) not in _CHAIN_KERNEL_TYPES or X.ndim != 2 or X.shape[1:] != (2 * self.n,) \
+                or not math.isfinite(X.sum()):
+            return super().factorized_along(X)
+        from ._chain_kernels import chain_factorized_along
+
+        return chain_factorized_along(self._M, self._mu, self.inertia, self.friction, self.g, X, _NO_GAINS,
+                                      _NO_GAINS, False, False)
+
     def taylor_terms_along(self, X, U):
         """:meth:`~slmpc.models.base.Model.taylor_terms_along` in one compiled call for the
         classes of :meth:`taylor_terms` (its reference path at the points it declines)."""

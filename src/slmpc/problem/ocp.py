@@ -475,10 +475,8 @@ class OCP:
         if self.linearization == "taylor":  # every point's terms at once (Model.taylor_terms_along)
             f, A, B = (np.asarray(t, dtype=float) for t in self.model.taylor_terms_along(points, inputs))
             c = f - np.einsum("kij,kj->ki", A, points) - np.einsum("kij,kj->ki", B, inputs)
-        else:
-            A, B, c = np.empty((H, nx, nx)), np.empty((H, nx, nu)), np.empty((H, nx))
-            for k in range(H):
-                A[k], B[k], c[k] = self.model.factorized(points[k])
+        else:  # Model.factorized_along
+            A, B, c = (np.asarray(t, dtype=float) for t in self.model.factorized_along(points))
         if disturbance is not None:
             for k in range(H):
                 c[k] = c[k] + self.model.joint_force_input(points[k]) @ disturbance
