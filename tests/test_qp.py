@@ -534,21 +534,29 @@ def _assert_same_steps(direct, transcribed, states, goal, measure=lambda x: x):
             np.testing.assert_allclose(r_d.x_pred, r_t.x_pred, rtol=0, atol=1e-10)
             np.testing.assert_allclose(r_d.blocks, r_t.blocks, rtol=0, atol=1e-12)
             assert r_d.info["backend"] == r_t.info["backend"]
+            assert ("coupling" in r_d.info) == ("coupling" in r_t.info)
+            if "coupling" in r_t.info:  # the iterations: the same start, steps and costs
+                c_d, c_t = r_d.info["coupling"], r_t.info["coupling"]
+                assert c_d["start"] == c_t["start"] and c_d["iterations"] == c_t["iterations"]
+                np.testing.assert_allclose(c_d["costs"], c_t["costs"], rtol=1e-12)
         took += direct.data.step_model is None
         assert transcribed.data.step_model is not None or transcribed.ocp.linearization == "taylor" \
             or a.status != "solved"
     return took
 
 
-@pytest.mark.parametrize("linearization", ["coupled_torque", "fixed_state", "taylor"])
-def test_direct_step_equals_the_transcribed_step_on_every_model(any_model, linearization):
+@pytest.mark.parametrize("linearization, iterations", [("coupled_torque", 0), ("coupled_torque", 2),
+                                                       ("fixed_state", 0), ("taylor", 0)])
+def test_direct_step_equals_the_transcribed_step_on_every_model(any_model, linearization, iterations):
     """``OCP.direct_step`` + ``QPSolver.solve_direct`` (no problem object) against
-    ``transcribe`` + ``solve`` over a closed loop: the same commands and records."""
+    ``transcribe`` + ``solve`` over a closed loop: the same commands and records, frozen
+    and iterated Coupled Torque (the coupled problem's cooperative iterations) alike."""
     from .conftest import random_state
 
     model = any_model
     rng = np.random.default_rng(3)
-    direct, transcribed = _direct_and_transcribed(model, linearization, dt=0.02, horizon=12, segments=4)
+    direct, transcribed = _direct_and_transcribed(model, linearization, dt=0.02, horizon=12, segments=4,
+                                                  coupling_iterations=iterations)
     goal = random_state(model, rng, 0.3)
     plant = slmpc.simulation.Plant(model, random_state(model, rng, 0.3))
     states = []
@@ -581,6 +589,15 @@ def test_direct_step_equals_the_transcribed_step_offset_free_and_at_torque_level
     transcribed.reset()
     assert _assert_same_steps(direct, transcribed, states, goal, measure=lambda x: x[:7]) == len(states)
 
+    direct, transcribed = _direct_and_transcribed(model, "coupled_torque", coupling_iterations=3, **options)
+    plant = slmpc.simulation.Plant(model, x0)
+    states = []
+    for _ in range(30):
+        states.append(plant.x.copy())
+        plant.step(transcribed.step(plant.x, goal), 0.01)
+    transcribed.reset()
+    assert _assert_same_steps(direct, transcribed, states, goal) == len(states)
+
     for linearization in ("fixed_state", "taylor"):
         direct, transcribed = _direct_and_transcribed(arm, linearization, u_min=-20.0, u_max=20.0, **options)
         plant = slmpc.simulation.Plant(arm, x0)
@@ -594,14 +611,16 @@ def test_direct_step_equals_the_transcribed_step_offset_free_and_at_torque_level
 
 
 def test_direct_step_is_not_taken_where_the_step_needs_its_problem():
-    """A reference, joint limits, iterated coupling and another backend go through
-    ``transcribe``; a Coupled-Torque estimator reads the block model it leaves out."""
+    """Joint limits, another backend and the NumPy solver go through ``transcribe``; a
+    Coupled-Torque estimator reads the block model it leaves out. The plain and the
+    iterated step take the direct path."""
     from slmpc.estimation import CoupledTorqueKalman
 
     model = _two_link()
-    for options in ({"limits": "soft", "q_max": [1.0, 1.0]}, {"coupling_iterations": 2}, {"backend": "osqp"},
-                    {"jit": False}, {"estimator": CoupledTorqueKalman(model, CL_OPTIONS["dt"])}, {}):
+    direct = ({}, {"coupling_iterations": 2})
+    for options in ({"limits": "soft", "q_max": [1.0, 1.0]}, {"backend": "osqp"}, {"jit": False},
+                    {"estimator": CoupledTorqueKalman(model, CL_OPTIONS["dt"])}, *direct):
         mpc = slmpc.MPC(model, linearization="coupled_torque", solver="qp", **{**CL_OPTIONS, **options})
         mpc.step(CL_X0[:2] if "estimator" in options else CL_X0, CL_GOAL)
         assert mpc.records[-1].status == "solved", options
-        assert (mpc.data.step_model is None) == (not options), options  # only the plain step is direct
+        assert (mpc.data.step_model is None) == (options in direct), options

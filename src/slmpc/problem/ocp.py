@@ -415,24 +415,37 @@ class OCP:
         as the linearization.
 
         Same arguments as :meth:`transcribe`. Returns ``(Ad, Bd, cd, x0, x_refs,
-        u_refs, Q_f)`` by blocks (``x0 (J, ns)``, ``x_refs (J, 1, ns)``, ``u_refs (J,
-        1, nb)``, ``Q_f (J, ns, ns)``; the weights and bounds are ``data``'s), the
-        same numbers as the problem's, or ``None`` where the step needs
-        :meth:`transcribe`: the nonlinear model, iterated Coupled Torque, joint limits,
+        u_refs, Q_f, coupled)`` by blocks (``x0 (J, ns)``, ``x_refs (J, 1, ns)``,
+        ``u_refs (J, 1, nb)``, ``Q_f (J, ns, ns)``; the weights and bounds are
+        ``data``'s), the same numbers as the problem's; ``coupled``, under iterated
+        Coupled Torque, the coupled problem's ``(Ad, Bd, cd, x0, x_refs, u_refs, Q, R,
+        Q_f, lo, hi)`` (one block), else ``None``. ``None`` where the step needs
+        :meth:`transcribe`: the nonlinear model, joint limits,
         a linearization along the trajectory, and whatever the compiled step model
         declines (``_step_model_compiled``; the NumPy path then names the
         failure). It leaves ``data.factorization`` as :meth:`transcribe` does and
         ``data.step_model`` empty: an estimator that predicts with the block model
         (``CoupledTorqueKalman``) needs :meth:`transcribe`.
         """
-        if self.nonlinear or self.coupling_iterations or data.state_limits is not None \
-                or self.linearize_along == "trajectory" or self.linearization not in LINEARIZATIONS:
+        if self.nonlinear or data.state_limits is not None or self.linearize_along == "trajectory" \
+                or self.linearization not in LINEARIZATIONS:
             return None
         x_goal, u_goal = self.target(data, np.asarray(x_goal, dtype=float), disturbance)
-        _, Q_f = self.terminal_weight(data, x_goal, u_goal)
-        blocks, _ = self._step_kernel(data, x, u_goal if u_start is None else u_start, disturbance)
+        Q_f_full, Q_f = self.terminal_weight(data, x_goal, u_goal)
+        u_start = u_goal if u_start is None else u_start
+        blocks, factorization = self._step_kernel(data, x, u_start, disturbance)
         if blocks is None:
             return None
+        coupled = None
+        if self.coupling_iterations:  # the full Fixed-State model, as _coupled makes it
+            full = data.coupled_index
+            if full is None:
+                full = data.coupled_index = full_block(self.model.nx, self.model.nu)
+            disc = self._coupled_compiled(full, x, u_start, disturbance, factorization)
+            if disc is None:
+                return None
+            coupled = (disc.Ad, disc.Bd, disc.cd, x[None], x_goal[None, None], u_goal[None, None], self.Q[None],
+                       self.R[None], Q_f_full[None], self.u_min[None], self.u_max[None])
         data.step_model = None
         idx = data.index
         # a fixed goal is gathered once; its target input moves with an estimated disturbance
@@ -443,7 +456,7 @@ class OCP:
         if refs[2] != u_key:
             refs = (*refs[:2], u_key, idx.gather_input(u_goal)[:, None, :])
         data.direct_refs = refs
-        return blocks[3], blocks[4], blocks[5], idx.gather_state(x), refs[1], refs[3], Q_f
+        return blocks[3], blocks[4], blocks[5], idx.gather_state(x), refs[1], refs[3], Q_f, coupled
 
     def _path(self, reference, disturbance):
         """A reference window, checked, and shifted under a disturbance by the target's

@@ -539,30 +539,39 @@ class QPSolver(Solver):
         that is lower on the coupled cost, so that iterations add up over the steps
         (:mod:`slmpc.solvers.cooperative`); the result's cost and prediction are the
         coupled model's, ``info["coupling"]`` the costs and steps of the iterations."""
-        full, S, nu = problem.coupled, problem.segments, problem.nu
+        full = problem.coupled
         m = full.model
-        seg = segment_layout(full.horizon, S)[0]
-        if self._use_jit():
-            P, q, const = _kernels().condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q,
-                                                     full.R, full.Q_f, seg, S)
+        coupled = (m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R, full.Q_f, full.lo, full.hi)
+        return self._cooperate_on(coupled, problem.index, full.horizon, problem.segments, problem.iterations, frozen,
+                                  t0, warm, full)
+
+    def _cooperate_on(self, coupled: tuple, index, horizon: int, S: int, iterations: int, frozen: SolveResult,
+                      t0: float, warm=None, full: LinearProblem | None = None) -> SolveResult:
+        """:meth:`_cooperate` on the coupled problem's arrays ``(Ad, Bd, cd, x0, x_refs,
+        u_refs, Q, R, Q_f, lo, hi)`` (one block) and the frozen step's block layout
+        ``index``; ``full``, the coupled problem itself, for the NumPy path (``jit=False``)
+        and its state limits (``None``: the compiled path, which needs neither)."""
+        Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, full_lo, full_hi = coupled
+        nx, nu = Bd.shape[1], Bd.shape[2]
+        seg = segment_layout(horizon, S)[0]
+        jit = self._use_jit() or full is None
+        if jit:
+            P, q, const = _kernels().condense_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, S)
         else:
             cq = condense(full)
             P, q, const = cq.P, cq.q, cq.const
         lo, hi = np.empty(S * nu), np.empty(S * nu)
-        lo.reshape(S, nu)[:] = full.lo[0]
-        hi.reshape(S, nu)[:] = full.hi[0]
+        lo.reshape(S, nu)[:] = full_lo[0]
+        hi.reshape(S, nu)[:] = full_hi[0]
         layout = self._coupled_layout
-        if layout is None or layout[0] is not problem.index or layout[1] != (S, nu):
+        if layout is None or layout[0] is not index or layout[1] != (S, nu):
             # the joints' variables depend on the block layout only: made once per layout
-            var, mask = block_variables(problem.index, S, nu)
-            layout = self._coupled_layout = (problem.index, (S, nu), var, mask, var[mask], mask.reshape(-1))
+            var, mask = block_variables(index, S, nu)
+            layout = self._coupled_layout = (index, (S, nu), var, mask, var[mask], mask.reshape(-1))
         var, mask = layout[2], layout[3]
-        jit = self._use_jit()
         eps = self.tolerances("batched")
 
         def box(Pb, qb, lob, hib, zb):
-            if jit:
-                return _kernels().box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
             return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
         start, started = frozen.u.reshape(-1), "frozen"
@@ -573,16 +582,14 @@ class QPSolver(Solver):
                 start, started = shifted, "warm"
         if jit:
             z, costs, steps, done, _ = _kernels().cooperate_blocks(P[0], q[0], float(const[0]), lo, hi, start, var,
-                                                                   mask, problem.iterations, _STALL, *eps,
-                                                                   self.max_iter)
+                                                                   mask, iterations, _STALL, *eps, self.max_iter)
             run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
         else:
-            run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, problem.iterations, box)
-        U = np.minimum(np.maximum(run.z.reshape(S, nu), full.lo[0]), full.hi[0])
-        if jit and full.state_limits is None:  # compiled: the NumPy rollout costs more than the rest
-            costs, X = _kernels().rollout_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
-                                                 full.Q_f, seg, U[None])
-            cost, x_pred = float(costs.sum()), full.index.scatter_state(X, full.nx)
+            run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box)
+        U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
+        if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
+            costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
+            cost, x_pred = float(costs.sum()), X[:, 0, :].copy()  # one block holding every state, in order
         else:
             cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
@@ -591,7 +598,7 @@ class QPSolver(Solver):
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
                            iterations=frozen.iterations + run.iterations, solve_time=time.perf_counter() - t0,
-                           x_pred=x_pred, blocks=problem.to_blocks(U), info=info)
+                           x_pred=x_pred, blocks=index.gather_input(U).transpose(1, 0, 2), info=info)
 
     def _solve_ltv(self, problem, warm, t0: float) -> SolveResult:
         """A step linearized along a trajectory (:class:`~slmpc.problem.LTVProblem`):
@@ -752,11 +759,16 @@ class QPSolver(Solver):
         if self.backend not in ("auto", "batched") or not self._use_jit():
             return None
         ocp = self.ocp
-        Ad, Bd, cd, x0, x_refs, u_refs, Q_f = arrays
-        z0, _ = self._start(data.n_blocks, ocp.segments, data.block_inputs, u_refs[:, 0], warm)
+        Ad, Bd, cd, x0, x_refs, u_refs, Q_f, coupled = arrays
+        z0, cold = self._start(data.n_blocks, ocp.segments, data.block_inputs, u_refs[:, 0], warm)
         result = self._solve_blocks(Ad, Bd, cd, x0, x_refs, u_refs, data.Q, data.R, Q_f, data.lo, data.hi,
                                     data.index, ocp.horizon, ocp.segments, ocp.model.nx, ocp.model.nu, z0, t0)
-        return result if result.success else None
+        if not result.success:
+            return None
+        if coupled is not None:  # iterated Coupled Torque, from the frozen plan as in solve
+            result = self._cooperate_on(coupled, data.index, ocp.horizon, ocp.segments, ocp.coupling_iterations,
+                                        result, t0, None if cold else z0)
+        return result
 
     def _solve_blocks(self, Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, lo, hi, index, horizon: int, S: int,
                       nx: int, nu: int, z0, t0: float) -> SolveResult:
