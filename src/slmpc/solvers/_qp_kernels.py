@@ -265,18 +265,12 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
             for b in range(a, nb):
                 Pj[off + a, off + b] += 2.0 * My[ns + a, ns + b]
         # propagate over the segment: G <- A^L G + C_L E_s, f <- A^L f + d_L
+        _weighted_columns(Phi[L], G, ns, ncol, Gn)  # Phi_x G, then the segment's own Gamma
         for a in range(ns):
             acc = d[L, a]
             for b in range(ns):
                 acc += Phi[L, a, b] * xf[b]
             xn[a] = acc
-            for col in range(ncol):
-                Gn[a, col] = 0.0
-            for b in range(ns):
-                w = Phi[L, a, b]
-                if w != 0.0:
-                    for col in range(ncol):
-                        Gn[a, col] += w * G[b, col]
             for b in range(nb):
                 Gn[a, off + b] = Phi[L, a, ns + b]
         for a in range(ns):
@@ -947,14 +941,10 @@ def condense_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
             q[off + a] -= 2.0 * acc
             const += u_ref[ku, a] * acc
         begun = max(active, off + nu)
+        _weighted_columns(As[k], G, nx, active, Gn)  # A_k G over the columns begun, then B_k's
         for a in range(nx):
-            for col in range(begun):
+            for col in range(active, begun):
                 Gn[a, col] = 0.0
-            for b in range(nx):
-                w = As[k, a, b]
-                if w != 0.0:
-                    for col in range(active):
-                        Gn[a, col] += w * G[b, col]
             for i in range(nu):
                 Gn[a, off + i] += Bs[k, a, i]
             acc = cs[k, a]
