@@ -963,7 +963,10 @@ def condense_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, segments):
 @njit(cache=True, fastmath=FASTMATH)
 def rollout_ltv(As, Bs, cs, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
     """:meth:`slmpc.problem.ltv.LTVProblem.rollout` of one candidate ``U (S, nu)``
-    compiled: ``(cost, X (H + 1, nx))`` (arguments as :func:`condense_ltv`)."""
+    compiled: ``(cost, X (H + 1, nx))`` (arguments as :func:`condense_ltv`). The loop is
+    :func:`_rollout_one`'s with a model per step; the two are kept apart on purpose: a
+    shared helper for the weighted errors, not inlined, slowed the Coupled-Torque batched
+    solve from 45 to 73 us (measured)."""
     H, nx, nu = Bs.shape
     X = np.empty((H + 1, nx))
     for a in range(nx):
