@@ -69,12 +69,119 @@ def test_compiled_iterations_equal_the_numpy_iterations(seed):
 
     for iterations in (1, 3, 40):
         ref = cooperate(P, q, 0.5, lo, hi, z0, var, mask, iterations, box)
-        z, costs, steps, done, status = kernels.cooperate_blocks(P, q, 0.5, lo, hi, z0, var, mask, iterations,
-                                                                 _STALL, *eps)
+        z, costs, steps, done, status = kernels.cooperate_blocks(P, q, 0.5, lo, hi, z0, np.zeros((0, 0, 0)), var,
+                                                                 mask, iterations, _STALL, *eps)
         assert done == ref.iterations and status == 0
         np.testing.assert_allclose(z, ref.z, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(costs[: done + 1], ref.costs, rtol=1e-11)
         np.testing.assert_allclose(steps[:done], ref.steps, rtol=1e-9, atol=1e-12)
+
+
+def _random_model(rng, dense_q: bool, moving: bool, joints=3, ns=6, horizon=12, segments=4):
+    """A random stable one-block model, its cost, its condensed QP (``condense_blocks``:
+    the backward recursion, an implementation independent of the adjoint passes) and
+    a joint partition of its inputs."""
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.qp import segment_layout
+
+    nu = joints
+    A = rng.standard_normal((ns, ns))
+    A *= 0.97 / max(abs(np.linalg.eigvals(A)))
+    B, c, x0 = rng.standard_normal((ns, nu)), 0.2 * rng.standard_normal(ns), rng.standard_normal(ns)
+    M = rng.standard_normal((ns, ns))
+    Q = M @ M.T / ns + 0.2 * np.eye(ns) if dense_q else np.diag(rng.uniform(0.5, 2.0, ns))
+    R = np.diag(rng.uniform(0.05, 0.5, nu))
+    Q_f = 3.0 * (M.T @ M) / ns + np.eye(ns)
+    x_ref = rng.standard_normal((horizon + 1 if moving else 1, ns))
+    u_ref = rng.standard_normal((horizon if moving else 1, nu))
+    seg = segment_layout(horizon, segments)[0]
+    model = (A, B, c, x0, x_ref, u_ref, Q, R, Q_f)
+    P, q, const = kernels.condense_blocks(*(np.ascontiguousarray(a)[None] for a in model), seg, segments)
+    index = partition_blocks(tuple(JointBlock(f"j{j}", (j,), (j,)) for j in range(joints)))
+    var, mask = block_variables(index, segments, nu)
+    lo, hi = np.full(segments * nu, -1.5), np.full(segments * nu, 1.5)
+    return model, seg, P[0], q[0], float(const[0]), lo, hi, var, mask
+
+
+def _own_blocks(rng, var):
+    """Positive definite joint Hessians other than the coupled Hessian's own blocks
+    (as Coupled Torque's frozen blocks are)."""
+    J, m = var.shape
+    W = rng.standard_normal((J, m, m))
+    return np.einsum("jab,jcb->jac", W, W) + m * np.eye(m)[None]
+
+
+@pytest.mark.parametrize("dense_q, moving", [(False, False), (True, False), (False, True)])
+def test_iterations_on_the_model_equal_the_iterations_on_its_condensed_hessian(dense_q, moving):
+    """``cooperate_model`` (adjoint passes, no Hessian) against :func:`cooperate` on the
+    condensed QP with the same joint Hessians: the same plans, costs and steps, and its
+    states and cost are the final plan's rollout."""
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.cooperative import _STALL
+
+    rng = np.random.default_rng(7 + 3 * dense_q + moving)
+    model, seg, P, q, const, lo, hi, var, mask = _random_model(rng, dense_q, moving)
+    blocks = _own_blocks(rng, var)
+    z0 = rng.uniform(-1, 1, q.size)
+    eps = (1e-12, 1e-13, 500)
+
+    def box(Pb, qb, lob, hib, zb):
+        return kernels.box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps)[0]
+
+    for iterations in (1, 4, 30):
+        ref = cooperate(P, q, const, lo, hi, z0, var, mask, iterations, box, blocks)
+        z, costs, steps, done, status, started, cost, X = kernels.cooperate_model(
+            *model, seg, lo, hi, z0, np.zeros(0), blocks, var, mask, iterations, _STALL, *eps)
+        assert done == ref.iterations and status == 0 and started == 0
+        np.testing.assert_allclose(z, ref.z, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(costs[: done + 1], ref.costs, rtol=1e-10)
+        np.testing.assert_allclose(steps[:done], ref.steps, rtol=1e-8, atol=1e-11)
+        rolled, X_ref = kernels.rollout_blocks(*(np.ascontiguousarray(a)[None] for a in model), seg,
+                                               z.reshape(1, seg.max() + 1, -1))
+        assert cost == pytest.approx(float(rolled[0]), rel=1e-10)
+        np.testing.assert_allclose(X, X_ref[:, 0, :], rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_other_joint_hessians_keep_the_cost_falling_to_the_centralized_optimum(seed):
+    """Joint Hessians other than the coupled ones (Coupled Torque's own, in the solver)
+    still give a descent step each iteration: the cost never increases, and the one
+    fixed point is the centralized box QP's optimum."""
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.cooperative import _STALL
+
+    rng = np.random.default_rng(40 + seed)
+    model, seg, P, q, const, lo, hi, var, mask = _random_model(rng, seed == 1, seed == 2)
+    z, costs, steps, done, status, _, cost, _ = kernels.cooperate_model(
+        *model, seg, lo, hi, rng.uniform(-1, 1, q.size), np.zeros(0), _own_blocks(rng, var), var, mask, 20000,
+        0.0, 1e-12, 1e-13, 500)
+    trace = costs[: done + 1]
+    assert done > 10 and np.all(np.diff(trace) <= 1e-10 * abs(trace[0]))
+    optimum = box_qp(P[None], q[None], lo[None], hi[None], np.zeros((1, q.size)), 1e-13, 1e-14, 500)[0][0]
+    best = 0.5 * optimum @ P @ optimum + q @ optimum + const
+    assert cost == pytest.approx(best, rel=1e-7, abs=1e-9)
+    np.testing.assert_allclose(z, optimum, atol=1e-5)
+
+
+def test_the_model_iterations_start_from_the_warm_plan_only_where_it_is_lower_and_finite():
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.cooperative import _STALL
+
+    rng = np.random.default_rng(3)
+    model, seg, P, q, const, lo, hi, var, mask = _random_model(rng, False, False)
+    blocks = _own_blocks(rng, var)
+    optimum = box_qp(P[None], q[None], lo[None], hi[None], np.zeros((1, q.size)), 1e-13, 1e-14, 500)[0][0]
+    far = np.clip(optimum + 1.0, lo, hi)
+
+    def started(z0, warm):
+        return kernels.cooperate_model(*model, seg, lo, hi, z0, warm, blocks, var, mask, 1, _STALL, 1e-12, 1e-13,
+                                       500)[5]
+
+    assert started(far, optimum) == 1
+    assert started(optimum, far) == 0
+    bad = optimum.copy()
+    bad[2] = np.nan
+    assert started(far, bad) == 0
 
 
 def _chain_problem(iterations):

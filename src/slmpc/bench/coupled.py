@@ -95,17 +95,20 @@ def measure_convergence(quick: bool = False, progress=None) -> dict:
 
 
 def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
-    """Time of the frozen step, of the coupled set-up and of one cooperative iteration
-    against N, and the fitted exponents.
+    """Time of the frozen step, of the coupled iterations' set-up and of one cooperative
+    iteration against N, and the fitted exponents.
 
     The frozen step is the whole QP solve of a step problem (best of ``repeats``). The
-    iterations are timed apart from their set-up (the coupled problem condensed once,
-    shared with Fixed State's): ``cooperate`` with 5 iterations less with 1, over the
-    iterations it ran, best of ``repeats``; the set-up is the condensing of the coupled
-    problem. The exponents are least-squares slopes of ``log time`` against ``log N``.
+    iterations are the compiled solver's (``_qp_kernels.cooperate_model``, on the coupled
+    model by adjoint passes, the joints' Hessians the frozen blocks'): one iteration is
+    the time of 5 iterations less that of 1, over the iterations run; the set-up is a
+    call with none (the start's pass). ``condensed_setup_ms`` is what the condensed form
+    (the NumPy path, and the fall-back of a failed frozen step) pays first: the coupled
+    problem condensed. The exponents are least-squares slopes of ``log time`` against
+    ``log N``.
     """
     from slmpc.solvers import QPSolver
-    from slmpc.solvers.cooperative import block_variables, cooperate
+    from slmpc.solvers.cooperative import _STALL, block_variables
     from slmpc.solvers.qp import _kernels, segment_layout
 
     kernels = _kernels()
@@ -120,36 +123,39 @@ def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
         problem = ctrl.build_problem(x, goal, ctrl.goal_input(goal))
         alone = dataclasses.replace(problem, coupled=None, iterations=0)  # the thesis's frozen step
         solver = QPSolver()
-        solver.solve(alone)
+        frozen_result = solver.solve(alone)
         frozen = min(_timed(lambda: solver.solve(alone)) for _ in range(repeats))
         full, S = problem.coupled, problem.segments
         m, seg = full.model, segment_layout(full.horizon, S)[0]
 
-        def setup():
+        def condensed():
             return kernels.condense_blocks(m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R,
                                            full.Q_f, seg, S)
 
-        P, q, const = setup()
-        set_up = min(_timed(setup) for _ in range(repeats))
+        condensed()
+        condensed_setup = min(_timed(condensed) for _ in range(repeats))
         lo, hi = np.tile(full.lo, (1, S))[0], np.tile(full.hi, (1, S))[0]
         var, mask = block_variables(problem.index, S, n)
-
-        def box(Pb, qb, lob, hib, zb):
-            return kernels.box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), 1e-9, 1e-10, 200)[0]
-
+        blocks = np.ascontiguousarray(frozen_result.info["block_hessians"])
+        arrays = tuple(np.ascontiguousarray(a[0]) for a in (m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs,
+                                                             full.Q, full.R, full.Q_f))
         z0 = np.clip(np.tile(full.u_ref[0], S), lo, hi)
+
+        def iterate(k):
+            return kernels.cooperate_model(*arrays, seg, lo, hi, z0, np.zeros(0), blocks, var, mask, k, _STALL,
+                                           1e-9, 1e-10, 200)
+
         runs = {}
-        for k in (1, 5):
-            cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box)
-            runs[k] = min((_timed(lambda k=k: cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box)),
-                           cooperate(P[0], q[0], float(const[0]), lo, hi, z0, var, mask, k, box).iterations)
-                          for _ in range(repeats))
+        for k in (0, 1, 5):
+            iterate(k)
+            runs[k] = min((_timed(lambda k=k: iterate(k)), int(iterate(k)[3])) for _ in range(repeats))
         done = max(runs[5][1] - runs[1][1], 1)
-        out[n] = {"frozen_ms": 1e3 * frozen, "coupled_setup_ms": 1e3 * set_up,
+        out[n] = {"frozen_ms": 1e3 * frozen, "coupled_setup_ms": 1e3 * runs[0][0],
+                  "condensed_setup_ms": 1e3 * condensed_setup,
                   "per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done, "iterations_timed": done}
     logs = np.log(np.asarray(list(out), dtype=float))
     slope = {key: float(np.polyfit(logs, np.log([max(out[n][key], 1e-9) for n in out]), 1)[0])
-             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms")}
+             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms")}
     return {"sizes": out, "exponents": slope}
 
 
@@ -200,12 +206,12 @@ def main(argv=None) -> dict:
     console = Console()
     print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
     scaling = result["scaling"]
-    scale = [[str(n), f"{r['frozen_ms']:.3f}", f"{r['per_iteration_ms']:.3f}", f"{r['coupled_setup_ms']:.3f}"]
-             for n, r in scaling["sizes"].items()]
-    ex = scaling["exponents"]
-    scale.append(["exponent", f"{ex['frozen_ms']:.2f}", f"{ex['per_iteration_ms']:.2f}", f"{ex['coupled_setup_ms']:.2f}"])
+    keys = ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms")
+    scale = [[str(n)] + [f"{r[key]:.3f}" for key in keys] for n, r in scaling["sizes"].items()]
+    scale.append(["exponent"] + [f"{scaling['exponents'][key]:.2f}" for key in keys])
     print_table(console, "Time against N (one step problem, best of repeats)",
-                ("N", "frozen step [ms]", "per iteration [ms]", "coupled set-up [ms]"), scale)
+                ("N", "frozen step [ms]", "per iteration [ms]", "iterations' set-up [ms]",
+                 "condensed set-up [ms]"), scale)
     console.print(f"wrote {path}")
     return result
 

@@ -1035,6 +1035,8 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     largest_residual : float
         ``residual.max()`` (NaN if one is): the caller needs these three, and a NumPy
         reduction each costs more than the whole loop here.
+    hessians : (J, n, n) array
+        Every block's condensed Hessian (iterated Coupled Torque's joint Hessians).
     """
     J, ns, nb = Bd.shape
     H = seg.shape[0]
@@ -1055,6 +1057,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     e, v = np.empty(ns), np.empty(nb)
     Xb = np.empty((H + 1, ns))
     Z = np.empty((J, n))
+    hessians = np.empty((J, n, n))
     costs = np.zeros(J)
     iterations = np.zeros(J, dtype=np.int64)
     status = np.zeros(J, dtype=np.int64)
@@ -1066,6 +1069,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
         qj[:] = 0.0
         _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, Pj, qj, ws, bw,
                            no_sensitivity)
+        hessians[j] = Pj
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):
@@ -1116,7 +1120,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
                     u[s, inputs[j, a]] = z[s * nb + a]
     worst, most_iterations, largest_residual = _worst(status, iterations, residual)
     return (Z.reshape(J, segments, nb), u, x_pred, costs, iterations, status, residual, unbounded, worst,
-            most_iterations, largest_residual)
+            most_iterations, largest_residual, hessians)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -1149,7 +1153,263 @@ def quadratic(P, q, z):
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_abs, eps_rel, max_iter):
+def _joint_blocks(P, blocks, lo, hi, var, mask):
+    """``(Pb (J, m, m), lob, hib (J, m))``: each joint's Hessian and bounds in the
+    cooperative iterations. ``blocks (J, m, m)``: the joints' own Hessians (Coupled
+    Torque's, its joints alone); with ``blocks.shape[0] == 0``, ``P``'s diagonal
+    blocks. Padding is a unit-Hessian variable held at zero by its bounds."""
+    J, m = var.shape
+    given = blocks.shape[0] == J
+    Pb = np.zeros((J, m, m))
+    lob, hib = np.zeros((J, m)), np.zeros((J, m))
+    for j in range(J):
+        for a in range(m):
+            if mask[j, a]:
+                lob[j, a], hib[j, a] = lo[var[j, a]], hi[var[j, a]]
+                for b in range(m):
+                    if mask[j, b]:
+                        Pb[j, a, b] = blocks[j, a, b] if given else P[var[j, a], var[j, b]]
+            else:
+                Pb[j, a, a] = 1.0
+    return Pb, lob, hib
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _best_responses(Pb, lob, hib, g, z, var, mask, d, work, eps_abs, eps_rel, max_iter):
+    """Every joint's best response to the gradient ``g`` of the coupled cost at ``z``,
+    the others held (a box QP each): fills the step ``d (n,)``; returns the worst of
+    the box QPs' codes."""
+    J, m = var.shape
+    zb, qb, best, gw, dw, ztw, yw, Lw, free = work
+    status = 0
+    for i in range(d.shape[0]):
+        d[i] = 0.0
+    for j in range(J):
+        for a in range(m):
+            zb[a] = z[var[j, a]] if mask[j, a] else 0.0
+        for a in range(m):  # joint j's own cost, the others held: (g_j - P_jj z_j)' v
+            acc = g[var[j, a]] if mask[j, a] else 0.0
+            for b in range(m):
+                acc -= Pb[j, a, b] * zb[b]
+            qb[a] = acc
+        for a in range(m):
+            best[a] = min(max(zb[a], lob[j, a]), hib[j, a])
+        code = _box_qp_one(Pb[j], qb, lob[j], hib[j], best, eps_abs, eps_rel, max_iter, gw, dw, ztw, Lw, yw, free)[1]
+        status = max(status, code)
+        for a in range(m):
+            if mask[j, a]:
+                d[var[j, a]] += best[a] - zb[a]
+    return status
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _convex_step(curvature, slope, stall):
+    """The exact line search's step in ``[0, 1]`` along the joints' combined step
+    (``slope = g'd``, ``curvature = d'P d``); 0 where the iterations stop: no descent,
+    or a step below ``stall``."""
+    if curvature <= 0.0 or slope >= 0.0:
+        return 0.0
+    alpha = min(1.0, -slope / curvature)
+    return alpha if alpha >= stall else 0.0
+
+
+@njit(cache=True)
+def _response_workspace(m):
+    """The buffers of :func:`_best_responses` for joints of ``m`` variables."""
+    return (np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
+            np.empty((m, m)), np.empty(m, dtype=np.int64))
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, U, X, grad, work, h):
+    """The cost of the plan ``U (S, nu)`` on one block's model and its gradient
+    ``grad (S, nu)`` by the adjoint; ``X (H + 1, ns)`` receives the states.
+
+    ``h = 1``: the model (references as in :func:`_rollout_one`, the same cost);
+    ``h = 0``: its homogeneous part (from zero, without ``c`` and the references), whose
+    cost is ``1/2 d'P d`` and gradient ``P d`` for the plan ``d`` and the condensed
+    Hessian ``P``. Costate ``lam_H = 2 Q_f e_H``, ``lam_k = 2 Q e_k + A' lam_(k+1)``;
+    ``dJ/du_k = 2 R v_k + B' lam_(k+1)``, summed over each segment's steps (``B'`` once
+    per segment, on the sum of its costates). ``AT``: ``A`` transposed (C order: both
+    sweeps read rows); ``q_diag (ns,)``: ``Q``'s diagonal where ``Q`` is diagonal, else
+    ``(0,)``. ``work``: six ``(ns,)``/``(nu,)`` buffers."""
+    ns, nu = B.shape
+    H = seg.shape[0]
+    e, v, lam, lam_n, bu, lam_sum = work
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    for a in range(ns):
+        X[0, a] = h * x0[a]
+    s_prev = -1
+    for k in range(H):
+        s = seg[k]
+        if s != s_prev:  # B u + c, once per segment
+            for a in range(ns):
+                acc = h * c[a]
+                for b in range(nu):
+                    acc += B[a, b] * U[s, b]
+                bu[a] = acc
+            s_prev = s
+        for a in range(ns):
+            acc = bu[a]
+            for b in range(ns):
+                acc += A[a, b] * X[k, b]
+            X[k + 1, a] = acc
+    grad[:, :] = 0.0
+    cost = 0.0
+    kx = H if moving_x else 0
+    for a in range(ns):
+        e[a] = X[H, a] - h * x_ref[kx, a]
+    for a in range(ns):
+        acc = 0.0
+        for b in range(ns):
+            acc += Q_f[a, b] * e[b]
+        cost += e[a] * acc
+        lam[a] = 2.0 * acc
+        lam_sum[a] = 0.0
+    diagonal = q_diag.shape[0] == ns
+    for k in range(H - 1, -1, -1):
+        s = seg[k]
+        for a in range(ns):  # lam holds lam_(k+1)
+            lam_sum[a] += lam[a]
+        ku = k if moving_u else 0
+        for a in range(nu):
+            v[a] = U[s, a] - h * u_ref[ku, a]
+        for a in range(nu):
+            acc = 0.0
+            for b in range(nu):
+                acc += R[a, b] * v[b]
+            cost += v[a] * acc
+            grad[s, a] += 2.0 * acc
+        if k == 0 or seg[k - 1] != s:  # the segment's first step: B' (the sum of its costates)
+            for b in range(ns):
+                w = lam_sum[b]
+                for a in range(nu):
+                    grad[s, a] += B[b, a] * w
+                lam_sum[b] = 0.0
+        kx = k if moving_x else 0
+        for a in range(ns):
+            e[a] = X[k, a] - h * x_ref[kx, a]
+        if diagonal:
+            for a in range(ns):
+                w = q_diag[a] * e[a]
+                cost += e[a] * w
+                lam_n[a] = 2.0 * w
+        else:
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * e[b]
+                cost += e[a] * acc
+                lam_n[a] = 2.0 * acc
+        for a in range(ns):
+            acc = lam_n[a]
+            for b in range(ns):
+                acc += AT[a, b] * lam[b]
+            lam_n[a] = acc
+        for a in range(ns):
+            lam[a] = lam_n[a]
+    return cost
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_warm, blocks, var, mask, iterations,
+                    stall, eps_abs, eps_rel, max_iter):
+    """The cooperative iterations of :func:`cooperate_blocks` on the coupled model itself,
+    without its condensed Hessian: each gradient and curvature by an adjoint pass
+    (:func:`_adjoint_pass`, ``O(H ns^2)``), the joints' Hessians given (``blocks``,
+    Coupled Torque's own). The NumPy oracle is :func:`slmpc.solvers.cooperative.cooperate`
+    with the condensed ``P`` and the same ``blocks``.
+
+    Parameters
+    ----------
+    A, B, c, x0, x_ref, u_ref, Q, R, Q_f : arrays
+        The coupled model's one block (as one block of :func:`rollout_blocks`).
+    seg : (H,) int array
+    lo, hi, z0 : (n,) arrays
+        Bounds of the plan (``n = S nu``) and the frozen-coupling plan.
+    z_warm : (n,) or (0,) array
+        The last step's plan shifted, taken instead of ``z0`` where it is finite and its
+        coupled cost is lower (as ``QPSolver._cooperate_on``); ``(0,)``: none.
+    blocks : (J, m, m) array
+    var, mask, iterations, stall, eps_abs, eps_rel, max_iter
+        As :func:`cooperate_blocks`.
+
+    Returns
+    -------
+    z : (n,) array
+    costs, steps, done, status
+        As :func:`cooperate_blocks` (the costs by the model: the same to rounding).
+    started : int
+        0: from ``z0``; 1: from ``z_warm``.
+    cost : float; X : (H + 1, ns) array
+        The final plan's coupled cost and states (updated along each step: both are
+        affine, resp. quadratic, in the plan).
+    """
+    ns, nu = B.shape
+    H = seg.shape[0]
+    n = lo.shape[0]
+    S = n // nu
+    J, m = var.shape
+    Pb, lob, hib = _joint_blocks(np.zeros((0, 0)), blocks, lo, hi, var, mask)
+    work = _response_workspace(m)
+    AT = np.ascontiguousarray(A.T)
+    diagonal = True
+    for a in range(ns):
+        for b in range(ns):
+            diagonal = diagonal and (a == b or Q[a, b] == 0.0)
+    q_diag = np.empty(ns if diagonal else 0)
+    for a in range(q_diag.shape[0]):
+        q_diag[a] = Q[a, a]
+    pw = (np.empty(ns), np.empty(nu), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns))
+    X, Xd = np.empty((H + 1, ns)), np.empty((H + 1, ns))
+    g, Pd = np.empty((S, nu)), np.empty((S, nu))
+    z, d = np.empty(n), np.empty(n)
+    for i in range(n):
+        z[i] = min(max(z0[i], lo[i]), hi[i])
+    cost = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, z.reshape((S, nu)), X, g, pw, 1.0)
+    started = 0
+    usable = z_warm.shape[0] == n
+    for i in range(z_warm.shape[0]):
+        usable = usable and np.isfinite(z_warm[i])
+    if usable:
+        for i in range(n):
+            d[i] = min(max(z_warm[i], lo[i]), hi[i])
+        warm_cost = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd,
+                                  pw, 1.0)
+        if not (cost <= warm_cost):
+            z, d, X, Xd, g, Pd, cost, started = d, z, Xd, X, Pd, g, warm_cost, 1
+    gf, Pdf = g.reshape(n), Pd.reshape(n)
+    costs, steps = np.zeros(iterations + 1), np.zeros(max(iterations, 1))
+    costs[0] = cost
+    done, status = 0, 0
+    for _ in range(iterations):
+        status = max(status, _best_responses(Pb, lob, hib, gf, z, var, mask, d, work, eps_abs, eps_rel, max_iter))
+        half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd, pw,
+                             0.0)
+        curvature, slope = 2.0 * half, 0.0
+        for i in range(n):
+            slope += gf[i] * d[i]
+        alpha = _convex_step(curvature, slope, stall)
+        if alpha == 0.0:
+            break
+        # the states and the gradient are affine in the plan: x + alpha dx, g + alpha P d
+        for i in range(n):
+            z[i] = min(max(z[i] + alpha * d[i], lo[i]), hi[i])
+            gf[i] += alpha * Pdf[i]
+        for k in range(H + 1):
+            for a in range(ns):
+                X[k, a] += alpha * Xd[k, a]
+        steps[done] = alpha
+        done += 1
+        cost += alpha * slope + 0.5 * alpha * alpha * curvature
+        costs[done] = cost
+        if costs[done - 1] - costs[done] <= stall * max(1.0, abs(costs[done - 1])):
+            break
+    return z, costs, steps, done, status, started, cost, X
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def cooperate_blocks(P, q, const, lo, hi, z0, blocks, var, mask, iterations, stall, eps_abs, eps_rel, max_iter):
     """:func:`slmpc.solvers.cooperative.cooperate` compiled, each joint's best response
     by :func:`_box_qp_one`: the same iterations (the NumPy form is the tests' oracle).
 
@@ -1157,6 +1417,8 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
     ----------
     P : (n, n) array; q : (n,) array; const : float
     lo, hi, z0 : (n,) arrays
+    blocks : (J, m, m) or (0, m, m) array
+        The joints' own Hessians (:func:`_joint_blocks`; empty: ``P``'s).
     var : (J, m) int array; mask : (J, m) bool array
         Each joint's variables in the plan (``cooperative.block_variables``).
     iterations : int
@@ -1179,25 +1441,12 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
     z = np.empty(n)
     for i in range(n):
         z[i] = min(max(z0[i], lo[i]), hi[i])
-    Pb = np.zeros((J, m, m))
-    lob, hib = np.zeros((J, m)), np.zeros((J, m))
-    for j in range(J):
-        for a in range(m):
-            if mask[j, a]:
-                lob[j, a], hib[j, a] = lo[var[j, a]], hi[var[j, a]]
-                for b in range(m):
-                    if mask[j, b]:
-                        Pb[j, a, b] = P[var[j, a], var[j, b]]
-            else:
-                Pb[j, a, a] = 1.0  # padding: a unit-Hessian variable held at zero by its bounds
+    Pb, lob, hib = _joint_blocks(P, blocks, lo, hi, var, mask)
+    work = _response_workspace(m)
     costs, steps = np.zeros(iterations + 1), np.zeros(max(iterations, 1))
     g = np.empty(n)
     Pz = np.empty(n)
     d = np.empty(n)
-    zb, qb, best = np.empty(m), np.empty(m), np.empty(m)
-    gw, dw, ztw, yw = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    Lw = np.empty((m, m))
-    free = np.empty(m, dtype=np.int64)
 
     def quad(v, Pv):
         acc = const
@@ -1215,23 +1464,7 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
     for _ in range(iterations):
         for i in range(n):
             g[i] = Pz[i] + q[i]
-            d[i] = 0.0
-        for j in range(J):
-            for a in range(m):
-                zb[a] = z[var[j, a]] if mask[j, a] else 0.0
-            for a in range(m):  # joint j's own cost, the others held: (g_j - P_jj z_j)' v
-                acc = g[var[j, a]] if mask[j, a] else 0.0
-                for b in range(m):
-                    acc -= Pb[j, a, b] * zb[b]
-                qb[a] = acc
-            for a in range(m):
-                best[a] = min(max(zb[a], lob[j, a]), hib[j, a])
-            code = _box_qp_one(Pb[j], qb, lob[j], hib[j], best, eps_abs, eps_rel, max_iter, gw, dw, ztw, Lw, yw,
-                               free)[1]
-            status = max(status, code)
-            for a in range(m):
-                if mask[j, a]:
-                    d[var[j, a]] += best[a] - zb[a]
+        status = max(status, _best_responses(Pb, lob, hib, g, z, var, mask, d, work, eps_abs, eps_rel, max_iter))
         curvature, slope = 0.0, 0.0
         for i in range(n):
             acc = 0.0
@@ -1239,10 +1472,8 @@ def cooperate_blocks(P, q, const, lo, hi, z0, var, mask, iterations, stall, eps_
                 acc += P[i, k] * d[k]
             curvature += d[i] * acc
             slope += g[i] * d[i]
-        if curvature <= 0.0 or slope >= 0.0:
-            break
-        alpha = min(1.0, -slope / curvature)
-        if alpha < stall:
+        alpha = _convex_step(curvature, slope, stall)
+        if alpha == 0.0:
             break
         for i in range(n):
             z[i] = min(max(z[i] + alpha * d[i], lo[i]), hi[i])

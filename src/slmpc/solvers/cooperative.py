@@ -21,8 +21,15 @@ et al. is the point ``alpha = 1 / J`` of the same segment, so this step is at le
 good. Every plan is a convex combination of feasible plans, so bounds hold throughout.
 The iterates approach the centralized (Fixed-State QP) optimum.
 
-An iteration costs one product ``P z`` and the joints' small QPs; the condensing of the
-coupled problem is shared with Fixed State's.
+Each joint's best response takes the coupled cost's gradient and, as its curvature, the
+Hessian of its own frozen-coupling block (the Coupled-Torque QP solved just before: the
+joint alone, as the thesis decouples it). Any positive definite choice keeps every step a
+descent step and the centralized optimum the only fixed point; the exact choice, the
+coupled Hessian's own blocks, needs the coupled problem condensed (what a failed frozen
+solve falls back to). The compiled solver never condenses the coupled problem: each
+iteration's gradient and curvature come from one adjoint pass over the coupled model
+(``O(H nx^2)``, ``_qp_kernels.cooperate_model``); :func:`cooperate` here, on the
+condensed ``P``, is its NumPy oracle.
 """
 
 from __future__ import annotations
@@ -81,7 +88,8 @@ def full_plan(blocks: np.ndarray, n: int, targets: np.ndarray, sources: np.ndarr
 
 
 def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np.ndarray, z0: np.ndarray,
-              var: np.ndarray, mask: np.ndarray, iterations: int, box_solver) -> CooperativeResult:
+              var: np.ndarray, mask: np.ndarray, iterations: int, box_solver,
+              blocks: np.ndarray | None = None) -> CooperativeResult:
     """Run ``iterations`` cooperative iterations from the plan ``z0``.
 
     Parameters
@@ -97,12 +105,18 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
     iterations : int
     box_solver : callable
         ``(P (J, m, m), q (J, m), lo, hi, z0) -> z (J, m)``: the batched box QP.
+    blocks : (J, m, m) array, optional
+        The Hessian each joint gives its own inputs in its best response (Coupled
+        Torque's, the joint alone: what the solver passes); default ``P``'s diagonal
+        blocks (the exact best response). Any positive definite choice keeps the
+        cost non-increasing and the centralized optimum as the only fixed point.
     """
     z = np.clip(np.asarray(z0, dtype=float), lo, hi)
     J, m = var.shape
     # each joint's own block of the Hessian (constant over the iterations); padding is a
     # unit-Hessian variable held at zero by its bounds
-    Pb = P[var[:, :, None], var[:, None, :]] * (mask[:, :, None] & mask[:, None, :])
+    own = P[var[:, :, None], var[:, None, :]] if blocks is None else np.asarray(blocks, dtype=float)
+    Pb = own * (mask[:, :, None] & mask[:, None, :])
     pad = ~mask
     Pb[:, np.arange(m), np.arange(m)] += pad
     lob = np.where(mask, lo[var], 0.0)

@@ -330,6 +330,11 @@ def box_qp(P, q, lo, hi, z0, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_
 
 
 # ----------------------------------------------------------------------------------------
+#: "no warm plan" / "no joint Hessians given" for the cooperative kernels
+_NO_PLAN = np.zeros(0)
+_NO_BLOCKS = np.zeros((0, 0, 0))
+
+
 @lru_cache(maxsize=1)
 def _kernels():
     """The compiled kernels (imported on first use: loading them takes a while)."""
@@ -488,7 +493,8 @@ class QPSolver(Solver):
         SolveResult
             ``u (S, nu)``, ``cost`` (the predicted cost of ``u``), ``x_pred (H + 1, nx)``,
             ``blocks (J, S, nb)``; ``info`` holds ``backend``, ``residual`` (the dual
-            residual: projected gradient, or OSQP's), ``block_iterations`` and ``block_costs``.
+            residual: projected gradient, or OSQP's), ``block_iterations``, ``block_costs``
+            and ``block_hessians`` (``(J, S nb, S nb)``, each block's condensed Hessian).
             A problem with ``state_limits`` is solved by the interior point of
             :mod:`slmpc.solvers.constrained` (rows on its predicted states), whatever the backend.
         """
@@ -550,50 +556,78 @@ class QPSolver(Solver):
         """:meth:`_cooperate` on the coupled problem's arrays ``(Ad, Bd, cd, x0, x_refs,
         u_refs, Q, R, Q_f, lo, hi)`` (one block) and the frozen step's block layout
         ``index``; ``full``, the coupled problem itself, for the NumPy path (``jit=False``)
-        and its state limits (``None``: the compiled path, which needs neither)."""
+        and its state limits (``None``: the compiled path, which needs neither).
+
+        Each joint's best response takes the coupled cost's gradient and the Hessian of
+        its own frozen-coupling block (``frozen.info["block_hessians"]``; the coupled
+        Hessian's own blocks where those are missing or not finite). Compiled and
+        without state limits, the iterations run on the coupled model itself
+        (``_qp_kernels.cooperate_model``: adjoint passes, the coupled problem never
+        condensed); otherwise on its condensed Hessian (``cooperate_blocks``, or
+        :func:`~slmpc.solvers.cooperative.cooperate` in NumPy), the same iterates."""
         Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, full_lo, full_hi = coupled
-        nx, nu = Bd.shape[1], Bd.shape[2]
+        nu = Bd.shape[2]
         seg = segment_layout(horizon, S)[0]
         jit = self._use_jit() or full is None
-        if jit:
-            P, q, const = _kernels().condense_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, S)
-        else:
-            cq = condense(full)
-            P, q, const = cq.P, cq.q, cq.const
-        lo, hi = np.empty(S * nu), np.empty(S * nu)
-        lo.reshape(S, nu)[:] = full_lo[0]
-        hi.reshape(S, nu)[:] = full_hi[0]
         layout = self._coupled_layout
-        if layout is None or layout[0] is not index or layout[1] != (S, nu):
-            # the joints' variables depend on the block layout only: made once per layout
+        bounds = (full_lo[0].tobytes(), full_hi[0].tobytes())
+        if layout is None or layout[0] is not index or layout[1] != (S, nu) or layout[6] != bounds:
+            # the joints' variables and the plan's bounds: made once per layout and bounds
             var, mask = block_variables(index, S, nu)
-            layout = self._coupled_layout = (index, (S, nu), var, mask, var[mask], mask.reshape(-1))
-        var, mask = layout[2], layout[3]
+            lo, hi = np.tile(full_lo[0], S), np.tile(full_hi[0], S)
+            layout = self._coupled_layout = (index, (S, nu), var, mask, var[mask], mask.reshape(-1), bounds, lo, hi)
+        var, mask, lo, hi = layout[2], layout[3], layout[7], layout[8]
         eps = self.tolerances("batched")
-
-        def box(Pb, qb, lob, hib, zb):
-            return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
-
+        blocks = frozen.info.get("block_hessians")
+        if not (isinstance(blocks, np.ndarray) and blocks.shape == (var.shape[0], var.shape[1], var.shape[1])
+                and math.isfinite(blocks.sum())):
+            blocks = None  # a failed frozen solve: the coupled Hessian's own blocks
+        else:
+            blocks = np.ascontiguousarray(blocks, dtype=float)
         start, started = frozen.u.reshape(-1), "frozen"
-        if warm is not None:
-            shifted = np.minimum(np.maximum(full_plan(warm, S * nu, layout[4], layout[5]), lo), hi)
-            quadratic = _kernels().quadratic if jit else _quadratic
-            if math.isfinite(shifted.sum()) and not (quadratic(P[0], q[0], start) <= quadratic(P[0], q[0], shifted)):
-                start, started = shifted, "warm"
-        if jit:
-            z, costs, steps, done, _ = _kernels().cooperate_blocks(P[0], q[0], float(const[0]), lo, hi, start, var,
-                                                                   mask, iterations, _STALL, *eps, self.max_iter)
+        shifted = None if warm is None else full_plan(warm, S * nu, layout[4], layout[5])
+        cost = None
+        if jit and blocks is not None and (full is None or full.state_limits is None):
+            # the kernel clips the warm plan and takes it only where it is finite
+            z, costs, steps, done, _, from_warm, cost, x_pred = _kernels().cooperate_model(
+                Ad[0], Bd[0], cd[0], x0[0], x_refs[0], u_refs[0], Q[0], R[0], Q_f[0], seg, lo, hi, start,
+                _NO_PLAN if shifted is None else shifted, blocks, var, mask, iterations, _STALL, *eps, self.max_iter)
             run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
+            started = "warm" if from_warm else started
+            U = z.reshape(S, nu)  # inside the bounds: the kernel's iterates are clipped
+            cost = float(cost)
         else:
-            run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box)
-        U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
-        if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
-            costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
-            cost, x_pred = float(costs.sum()), X[:, 0, :].copy()  # one block holding every state, in order
-        else:
-            cost, x_pred = full.predict(U[None])
+            if shifted is not None:
+                shifted = np.minimum(np.maximum(shifted, lo), hi)
+                if not math.isfinite(shifted.sum()):
+                    shifted = None
+            if jit:
+                P, q, const = _kernels().condense_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, S)
+            else:
+                cq = condense(full)
+                P, q, const = cq.P, cq.q, cq.const
+            quadratic = _kernels().quadratic if jit else _quadratic
+            if shifted is not None and not (quadratic(P[0], q[0], start) <= quadratic(P[0], q[0], shifted)):
+                start, started = shifted, "warm"
+            if jit:
+                z, costs, steps, done, _ = _kernels().cooperate_blocks(
+                    P[0], q[0], float(const[0]), lo, hi, start, _NO_BLOCKS if blocks is None else blocks, var, mask,
+                    iterations, _STALL, *eps, self.max_iter)
+                run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
+            else:
+                def box(Pb, qb, lob, hib, zb):
+                    return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
+
+                run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box, blocks)
+            U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
+            if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
+                costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
+                cost, x_pred = float(costs.sum()), X[:, 0, :].copy()  # one block holding every state, in order
+            else:
+                cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
-                                           "frozen_block_cost": frozen.cost, "start": started})
+                                           "frozen_block_cost": frozen.cost, "start": started,
+                                           "joint_hessians": "frozen blocks" if blocks is not None else "coupled"})
         return SolveResult(u=U, cost=cost, status=frozen.status,
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
@@ -677,6 +711,7 @@ class QPSolver(Solver):
             P, q = cq.P, cq.q
         if not (np.all(np.isfinite(P)) and np.all(np.isfinite(q))):
             return self._failed(problem, z0, "solver_failed", "the condensed QP holds non-finite values", t0, info)
+        info["block_hessians"] = P
         z, iterations, status, success, message = self._solve_condensed(backend, P, q, lo, hi, z0, cold, pad, info)
         if not np.all(np.isfinite(z)):
             return self._failed(problem, z0, status if not success else "solver_failed",
@@ -775,7 +810,7 @@ class QPSolver(Solver):
         """The compiled batched solve of every block (``_qp_kernels.solve_blocks``) and its
         result; a failed one has ``x_pred`` and ``blocks`` unset."""
         (Ub, u, x_pred, costs, block_iterations, codes, residual, unbounded, worst, most_iterations,
-         largest_residual) = _kernels().solve_blocks(
+         largest_residual, hessians) = _kernels().solve_blocks(
             Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, lo, hi, index.states, index.inputs,
             segment_layout(horizon, S)[0], S, nx, nu, z0, *self.tolerances("batched"), self.max_iter)
         n = S * lo.shape[1]
@@ -785,7 +820,7 @@ class QPSolver(Solver):
             iterations, status, success, message = _batched_outcome(block_iterations, codes, n, worst,
                                                                     most_iterations)
         info = {"backend": "closed_form" if unbounded else "batched", "jit": True, "residual": largest_residual,
-                "block_iterations": block_iterations, "block_costs": costs}
+                "block_iterations": block_iterations, "block_costs": costs, "block_hessians": hessians}
         if not success:
             return SolveResult(u=u, cost=float(costs.sum()), status=status, message=message,
                                iterations=iterations, solve_time=time.perf_counter() - t0, info=info)
