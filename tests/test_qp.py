@@ -114,12 +114,14 @@ def test_condensed_cost_and_states_equal_the_rollout(pad):
 
 
 @pytest.mark.skipif(numba_missing, reason="numba not installed")
-@pytest.mark.parametrize("ns, nb, H, S", [(3, 2, 11, 4), (3, 2, 12, 4), (14, 7, 50, 10), (2, 1, 7, 7), (4, 2, 9, 1)])
+@pytest.mark.parametrize("ns, nb, H, S", [(3, 2, 11, 4), (3, 2, 12, 4), (14, 7, 50, 10), (9, 3, 23, 4), (2, 1, 7, 7),
+                                          (4, 2, 9, 1)])
 def test_compiled_condensing_equals_matrix_power_condensing(ns, nb, H, S):
     """The backward recursion (the one the solver runs) and the forward one against the
     matrix-power form: uneven segments (11 steps in 4) and even ones (its shortcut), one
-    step per segment, one segment, a padded input; and the two recursions' start-state
-    sensitivities of the gradient against each other."""
+    step per segment, one segment, a padded input, blocks large enough for the BLAS
+    products (``BLAS_MIN_STATES``: 14 states, even; 9 states, uneven); and the two
+    recursions' start-state sensitivities of the gradient against each other."""
     from slmpc.solvers import _qp_kernels as kernels
 
     rng = np.random.default_rng(2 + ns + H)
@@ -137,6 +139,36 @@ def test_compiled_condensing_equals_matrix_power_condensing(ns, nb, H, S):
         np.testing.assert_allclose(got[2], cq.const, rtol=1e-12)
     np.testing.assert_array_equal(P, P.transpose(0, 2, 1))
     np.testing.assert_allclose(M, M_f, rtol=1e-12, atol=1e-12 * np.abs(M_f).max())
+
+
+@pytest.mark.skipif(numba_missing, reason="numba not installed")
+@pytest.mark.parametrize("n", [12, 40])
+def test_compiled_cholesky_on_both_paths_against_numpy(n):
+    """``_factor`` below ``LAPACK_MIN`` (its own loop) and from it on (LAPACK on the
+    gathered matrix, every unknown or a subset): the solve against NumPy's, and a matrix
+    that is not positive definite, or holds a NaN, is refused on either path."""
+    from slmpc.solvers import _qp_kernels as kernels
+
+    assert (n >= kernels.LAPACK_MIN) == (n == 40)
+    rng = np.random.default_rng(n)
+    G = rng.standard_normal((n, n))
+    M = G @ G.T + 0.1 * np.eye(n)
+    rhs = rng.standard_normal(n)
+    L, y = np.zeros((n, n)), np.zeros(n)
+    subset = np.flatnonzero(rng.random(n) < 0.85)  # gathered (on LAPACK's path if it is long enough)
+    for idx in (np.arange(n), subset):
+        m = len(idx)
+        assert kernels._cholesky_solve(M, rhs, np.concatenate([idx, np.zeros(n - m, dtype=np.int64)]), m, L, y)
+        np.testing.assert_allclose(y[:m], np.linalg.solve(M[np.ix_(idx, idx)], rhs[idx]), rtol=1e-9, atol=1e-12)
+    factors, ok = kernels.cholesky_blocks(M[None])
+    assert ok[0]
+    np.testing.assert_allclose(factors[0], np.linalg.cholesky(M), rtol=1e-10, atol=1e-12)
+    indefinite = M - (np.linalg.eigvalsh(M)[0] + 1.0) * np.eye(n)  # its smallest eigenvalue -1
+    bad = M.copy()
+    bad[n - 1, 0] = bad[0, n - 1] = np.nan
+    for wrong in (indefinite, bad):
+        assert not kernels._cholesky_solve(wrong, rhs, np.arange(n), n, L, y)
+        assert not kernels.cholesky_blocks(wrong[None])[1][0]
 
 
 @pytest.mark.skipif(numba_missing, reason="numba not installed")

@@ -376,8 +376,15 @@ def test_compiled_interior_point_is_the_numpy_reference(linearization, limits):
         _, problem = step_problem(linearization, "start", x0, goal, limits=limits)
         compiled, reference = QPSolver(jit=True).solve(problem), QPSolver(jit=False).solve(problem)
         assert compiled.status is reference.status
-        assert compiled.info["block_iterations"].tolist() == reference.info["block_iterations"].tolist()
-        assert np.allclose(compiled.u, reference.u, rtol=1e-6, atol=1e-6)  # ill-conditioned late Newton steps
+        # the same iterations, to one: the last one's stopping test sits at the tolerance, where
+        # rounding moves it (BLAS's kernels differ by CPU: an AMD EPYC gave 15 against 16)
+        extra = np.abs(compiled.info["block_iterations"] - reference.info["block_iterations"]).max()
+        assert extra <= 1
+        assert compiled.cost == pytest.approx(reference.cost, rel=1e-8, nan_ok=True)  # NaN: infeasible
+        # ill-conditioned late Newton steps: the plan moves along a flat valley of the cost by
+        # about 1e-5 in that last iteration
+        tol = 1e-6 if extra == 0 else 1e-4
+        assert np.allclose(compiled.u, reference.u, rtol=tol, atol=tol)
         assert compiled.info["jit"] and not reference.info["jit"]
 
 

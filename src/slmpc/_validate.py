@@ -63,6 +63,9 @@ def as_seed(value, name: str = "seed"):
 
 def as_array(value, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
     """Convert ``value`` to a float array, checking its shape and finiteness."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and (shape is None or value.shape == shape) \
+            and np.isfinite(value).all():  # every control step's case, without np.array's conversion
+        return value.copy()
     if isinstance(value, (str, bytes)) or value is None:
         raise ArgumentTypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
     try:
@@ -80,6 +83,8 @@ def as_array(value, name: str, shape: tuple[int, ...] | None = None) -> np.ndarr
 
 def as_state(x, name: str, nx: int) -> np.ndarray:
     """A measured state: shape ``(nx,)``; NaN/inf raise :class:`NonFiniteStateError`."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (nx,) and np.isfinite(x).all():
+        return x.copy()  # every control step's case, without np.array's conversion
     if isinstance(x, (str, bytes)) or x is None:
         raise ArgumentTypeError(f"{name} must be an array of numbers, got {type(x).__name__}")
     try:

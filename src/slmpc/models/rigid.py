@@ -344,10 +344,10 @@ class PlanarChain(RigidArm):
         if type(self) in _CHAIN_KERNEL_TYPES and x.shape == (2 * n,) and u.shape == (n,):
             from ._chain_taylor import chain_taylor
 
-            f, Jx, Ju, ok = chain_taylor(self._M, self._mu, self.inertia, self.friction, self.g,
-                                         np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), u, _NO_GAINS,
-                                         _NO_GAINS, False, self.u_min, self.u_max)
-            if ok and np.isfinite(f.sum() + Jx.sum() + Ju.sum()):
+            x = x if x.flags.c_contiguous else np.ascontiguousarray(x)  # then its halves are too
+            f, Jx, Ju, ok = chain_taylor(self._M, self._mu, self.inertia, self.friction, self.g, x[:n], x[n:], u,
+                                         _NO_GAINS, _NO_GAINS, False, self.u_min, self.u_max)
+            if ok and math.isfinite(f.sum() + Jx.sum() + Ju.sum()):
                 return f, Jx, Ju
         return super().taylor_terms(x, u)
 

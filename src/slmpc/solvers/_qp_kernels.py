@@ -33,6 +33,14 @@ ARMIJO = 1e-4
 MAX_HALVINGS = 30
 #: projected Newton iterations before the active-set method takes over
 NEWTON_ITERS = 25
+#: unknowns from which a Cholesky factorization calls LAPACK (:func:`_factor`): below it
+#: the scalar loop, which allocates nothing, is as fast (10 unknowns: equal; 20: the loop)
+LAPACK_MIN = 32
+#: states per block from which the condensing's products call BLAS (``np.dot``): its
+#: call costs a few tenths of a microsecond, more than the loops on Coupled Torque's
+#: blocks of two or four states; on the 14 states of a 7-joint block it takes half
+#: their time (measured)
+BLAS_MIN_STATES = 8
 #: status codes of the kernels
 SOLVED, MAX_ITER, FAILED, NON_FINITE = 0, 1, 2, 3
 
@@ -111,6 +119,8 @@ def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
     Mcum[0] = 0.0
     for a in range(ns):
         Phi[0, a, a] = 1.0
+    blas = ns >= BLAS_MIN_STATES  # the two products by BLAS (see BLAS_MIN_STATES)
+    T = np.empty((m, m)) if blas else np.empty((0, 0))
     # loops in axpy order (the innermost runs along a row: it vectorizes), zeros of Q
     # (a diagonal weight) and of A skipped
     for i in range(Lmax):
@@ -121,24 +131,36 @@ def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
                 if w != 0.0:
                     for col in range(m):
                         QPhi[i, a, col] += w * Phi[i, b, col]
-        Mcum[i + 1] = Mcum[i]
-        for a in range(ns):
+        if blas:  # M_{i+1} = M_i + Phi_i' (Q Phi_i), symmetric to rounding: made exactly so
+            np.dot(Phi[i].T, QPhi[i], T)
             for r in range(m):
-                p = Phi[i, a, r]
-                if p != 0.0:
-                    for col in range(r, m):
-                        Mcum[i + 1, r, col] += p * QPhi[i, a, col]
-        for r in range(m):
-            for col in range(r + 1, m):
-                Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
+                for col in range(r, m):
+                    v = Mcum[i, r, col] + 0.5 * (T[r, col] + T[col, r])
+                    Mcum[i + 1, r, col] = v
+                    Mcum[i + 1, col, r] = v
+        else:
+            Mcum[i + 1] = Mcum[i]
+            for a in range(ns):
+                for r in range(m):
+                    p = Phi[i, a, r]
+                    if p != 0.0:
+                        for col in range(r, m):
+                            Mcum[i + 1, r, col] += p * QPhi[i, a, col]
+            for r in range(m):
+                for col in range(r + 1, m):
+                    Mcum[i + 1, col, r] = Mcum[i + 1, r, col]
         # Phi_{i+1} = A Phi_i + [0, B],  d_{i+1} = A d_i + c
-        Phi[i + 1] = 0.0
+        if blas:
+            np.dot(A, Phi[i], Phi[i + 1])
+        else:
+            Phi[i + 1] = 0.0
+            for a in range(ns):
+                for b in range(ns):
+                    w = A[a, b]
+                    if w != 0.0:
+                        for col in range(m):
+                            Phi[i + 1, a, col] += w * Phi[i, b, col]
         for a in range(ns):
-            for b in range(ns):
-                w = A[a, b]
-                if w != 0.0:
-                    for col in range(m):
-                        Phi[i + 1, a, col] += w * Phi[i, b, col]
             for b in range(nb):
                 Phi[i + 1, a, ns + b] += B[a, b]
             acc = c[a]
@@ -389,27 +411,39 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
             acc += Q_f[a, b] * e[b]
         rho[a] = acc
         const += e[a] * acc
-    # backward: V, K_s, the diagonal blocks and the gradient (loops in axpy order)
+    # backward: V, K_s, the diagonal blocks and the gradient (loops in axpy order, or two
+    # BLAS products per segment on large blocks: T = Phi' V Phi holds both Phi_x' V Phi_x
+    # and Gamma' V Phi)
+    blas = ns >= BLAS_MIN_STATES
+    T = np.empty((m, m)) if blas else np.empty((0, 0))
     V[:, :] = Q_f  # VPhi = V [Phi_x, Gamma]; KG = Gamma' VPhi + M_u.: [K_s, the diagonal block]
     for s in range(S - 1, -1, -1):
         L = first[s + 1] - first[s]
         PhiL = Phi[L]
         off = s * nb
-        VPhi[:, :] = 0.0
-        for a in range(ns):
-            for k in range(ns):
-                v = V[a, k]
-                if v != 0.0:
-                    for b in range(m):
-                        VPhi[a, b] += v * PhiL[k, b]
+        if blas:
+            np.dot(V, PhiL, VPhi)
+            np.dot(PhiL.T, VPhi, T)
+            for a in range(nb):
+                for b in range(m):
+                    KG[a, b] = My[s, ns + a, b] + T[ns + a, b]
+        else:
+            VPhi[:, :] = 0.0
+            for a in range(ns):
+                for k in range(ns):
+                    v = V[a, k]
+                    if v != 0.0:
+                        for b in range(m):
+                            VPhi[a, b] += v * PhiL[k, b]
+            for a in range(nb):
+                for b in range(m):
+                    KG[a, b] = My[s, ns + a, b]
+                for k in range(ns):
+                    g = PhiL[k, ns + a]
+                    if g != 0.0:
+                        for b in range(m):
+                            KG[a, b] += g * VPhi[k, b]
         for a in range(nb):
-            for b in range(m):
-                KG[a, b] = My[s, ns + a, b]
-            for k in range(ns):
-                g = PhiL[k, ns + a]
-                if g != 0.0:
-                    for b in range(m):
-                        KG[a, b] += g * VPhi[k, b]
             for b in range(ns):
                 K[s, a, b] = KG[a, b]
             for b in range(nb):
@@ -428,6 +462,13 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
             rho_n[a] = acc
         for a in range(ns):
             rho[a] = rho_n[a]
+        if blas:  # V <- M_xx + Phi_x' V Phi_x, symmetric to rounding: made exactly so
+            for a in range(ns):
+                for b in range(a + 1):
+                    v = My[s, a, b] + 0.5 * (T[a, b] + T[b, a])
+                    V[a, b] = v
+                    V[b, a] = v
+            continue
         for a in range(ns):  # V <- M_xx + Phi_x' V Phi_x
             for b in range(ns):
                 V[a, b] = My[s, a, b]
@@ -445,7 +486,30 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     uniform = True
     for j in range(S):
         uniform = uniform and first[j + 1] - first[j] == first[1] - first[0]
-    if uniform:  # one segment length: the block (i, j) = 2 K_i W_(i-j-1), W_k = Phi_x^k Gamma
+    if uniform and blas and S > 1:  # as below, each block row's K_i W_k in one BLAS product
+        PhiL = Phi[first[1] - first[0]]
+        PhiX = np.empty((ns, ns))
+        WT = np.empty((S - 1, nb, ns))  # W_k'
+        for a in range(ns):
+            for b in range(ns):
+                PhiX[a, b] = PhiL[a, b]
+            for b in range(nb):
+                WT[0, b, a] = PhiL[a, ns + b]
+        for k in range(1, S - 1):
+            np.dot(WT[k - 1], PhiX.T, WT[k])
+        Ws = WT.reshape((S - 1) * nb, ns)
+        prod = np.empty(((S - 1) * nb, nb))  # row k nb + b: (W_k' K_i')[b], for the block row i
+        for i in range(1, S):
+            np.dot(Ws[:i * nb], K[i].T, prod[:i * nb])
+            for j in range(i):
+                row = (i - 1 - j) * nb
+                for a in range(nb):
+                    for b in range(nb):
+                        v = 2.0 * prod[row + b, a]
+                        Pj[i * nb + a, j * nb + b] = v
+                        Pj[j * nb + b, i * nb + a] = v
+        S_rows = 0
+    elif uniform:  # one segment length: the block (i, j) = 2 K_i W_(i-j-1), W_k = Phi_x^k Gamma
         PhiL = Phi[first[1] - first[0]]
         for a in range(ns):
             for b in range(nb):
@@ -524,8 +588,33 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _cholesky_solve(M, rhs, idx, m, L, y):
-    """Solve ``M[idx, idx] y = rhs[idx]`` into ``y[:m]``; False if not positive definite."""
+def _factor(M, idx, m, L):
+    """``(ok, F)``: the lower Cholesky factor ``F[:m, :m]`` of ``M[idx[:m], idx[:m]]``
+    (row-major; its strict upper part not read); ``ok`` False if it is not positive
+    definite to working precision (or not finite).
+
+    From ``LAPACK_MIN`` unknowns on, LAPACK's ``potrf`` (NumPy's ``cholesky`` in Numba)
+    on the gathered lower triangle, ``F`` a new array: blocked and vectorized, it takes
+    two thirds of the time of the loop below on the 70 unknowns of the 7-joint chain's
+    one block, the copies included (measured). Below, the loop into ``L`` (``F`` is
+    ``L``), which allocates nothing: the small blocks of Coupled Torque."""
+    if m >= LAPACK_MIN:
+        if m == M.shape[0]:  # every unknown, in order (idx ascends): M itself, which Numba copies
+            W = M
+        else:
+            W = np.empty((m, m))
+            for a in range(m):  # potrf reads this triangle only (Numba's wrapper: 'U' in F order)
+                ia = idx[a]
+                for b in range(a + 1):
+                    W[a, b] = M[ia, idx[b]]
+        try:
+            F = np.linalg.cholesky(W)
+        except Exception:  # noqa: BLE001 - Numba raises LinAlgError: not positive definite
+            return False, L
+        for a in range(m):
+            if not F[a, a] > 0.0:  # a NaN in M leaves NaN on the diagonal, which potrf accepts
+                return False, L
+        return True, F
     for a in range(m):
         ia = idx[a]
         for b in range(a + 1):
@@ -534,13 +623,23 @@ def _cholesky_solve(M, rhs, idx, m, L, y):
                 acc -= L[a, col] * L[b, col]
             if a == b:
                 if not acc > 0.0:
-                    return False
+                    return False, L
                 L[a, a] = np.sqrt(acc)
             else:
                 L[a, b] = acc / L[b, b]
+    return True, L
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _cholesky_solve(M, rhs, idx, m, L, y):
+    """Solve ``M[idx, idx] y = rhs[idx]`` into ``y[:m]``; False if not positive definite
+    (``L (n, n)``: the factor's buffer for small systems, :func:`_factor`)."""
+    ok, F = _factor(M, idx, m, L)
+    if not ok:
+        return False
     for a in range(m):
         y[a] = rhs[idx[a]]
-    _substitute(L, m, y)
+    _substitute(F, m, y)
     return True
 
 
@@ -725,39 +824,75 @@ def _active_set_one(P, q, lo, hi, z, eps_abs, eps_rel, max_iter, it, qmax, g, d,
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v):
+def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v, Bu, ucost):
     """Fill ``X (H + 1, ns)`` under ``U (S, nb)``; return the cost (references as in
-    :func:`_condense_one`)."""
+    :func:`_condense_one`; ``Bu (S, ns)`` and ``ucost (S,)`` are scratch).
+
+    The input holds over a segment, so ``B u_s + c`` is made once per segment, and under
+    a fixed input reference so is its cost; a diagonal ``Q`` (the usual weight) costs
+    ``ns`` per step instead of ``ns^2``: a third of the time of the plain loop on the
+    7-joint chain's one block (measured)."""
     ns, nb = B.shape
     H = seg.shape[0]
+    S = U.shape[0]
+    diagonal = True
+    for a in range(ns):
+        for b in range(ns):
+            if a != b and Q[a, b] != 0.0:
+                diagonal = False
+    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
+    for s in range(S):
+        for a in range(ns):
+            acc = c[a]
+            for b in range(nb):
+                acc += B[a, b] * U[s, b]
+            Bu[s, a] = acc
+        ucost[s] = np.nan  # not made yet
     for a in range(ns):
         X[0, a] = x0[a]
     cost = 0.0
-    moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
-    for k in range(H + 1):
-        W = Q_f if k == H else Q
-        kx = k if moving_x else 0
-        for a in range(ns):
-            e[a] = X[k, a] - x_ref[kx, a]
-        for a in range(ns):
-            for b in range(ns):
-                cost += e[a] * W[a, b] * e[b]
-        if k == H:
-            break
+    for k in range(H):
+        xk, xr = X[k], x_ref[k if moving_x else 0]
+        if diagonal:
+            for a in range(ns):
+                ea = xk[a] - xr[a]
+                cost += Q[a, a] * ea * ea
+        else:
+            for a in range(ns):
+                e[a] = xk[a] - xr[a]
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    acc += Q[a, b] * e[b]
+                cost += e[a] * acc
         s = seg[k]
-        ku = k if moving_u else 0
-        for a in range(nb):
-            v[a] = U[s, a] - u_ref[ku, a]
-        for a in range(nb):
-            for b in range(nb):
-                cost += v[a] * R[a, b] * v[b]
+        uc = ucost[s]
+        if moving_u or uc != uc:
+            ur = u_ref[k if moving_u else 0]
+            for a in range(nb):
+                v[a] = U[s, a] - ur[a]
+            uc = 0.0
+            for a in range(nb):
+                acc = 0.0
+                for b in range(nb):
+                    acc += R[a, b] * v[b]
+                uc += v[a] * acc
+            ucost[s] = uc
+        cost += uc
+        xn, bu = X[k + 1], Bu[s]
         for a in range(ns):
-            acc = c[a]
+            acc = bu[a]
             for b in range(ns):
-                acc += A[a, b] * X[k, b]
-            for b in range(nb):
-                acc += B[a, b] * U[s, b]
-            X[k + 1, a] = acc
+                acc += A[a, b] * xk[b]
+            xn[a] = acc
+    xr = x_ref[H if moving_x else 0]
+    for a in range(ns):
+        e[a] = X[H, a] - xr[a]
+    for a in range(ns):
+        acc = 0.0
+        for b in range(ns):
+            acc += Q_f[a, b] * e[b]
+        cost += e[a] * acc
     return cost
 
 
@@ -876,9 +1011,10 @@ def rollout_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, seg, U):
     X = np.empty((J, H + 1, ns))
     cost = np.zeros(J)
     e, v = np.empty(ns), np.empty(nb)
+    Bu, ucost = np.empty((U.shape[1], ns)), np.empty(U.shape[1])
     for j in range(J):
         cost[j] = _rollout_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, U[j],
-                               X[j], e, v)
+                               X[j], e, v, Bu, ucost)
     return cost, X.transpose(1, 0, 2).copy()
 
 
@@ -1046,7 +1182,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
         for a in range(nb):
             if inputs[j, a] >= 0 and (np.isfinite(lo_b[j, a]) or np.isfinite(hi_b[j, a])):
                 unbounded = False
-    Pj, qj = np.empty((n, n)), np.empty(n)
+    qj = np.empty(n)
     lo, hi = np.empty(n), np.empty(n)
     ws = _segment_workspace(seg, segments, ns, nb)
     bw = _backward_workspace(segments, ns, nb)
@@ -1055,6 +1191,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     L = np.empty((n, n))
     free = np.empty(n, dtype=np.int64)
     e, v = np.empty(ns), np.empty(nb)
+    Bu, ucost = np.empty((segments, ns)), np.empty(segments)
     Xb = np.empty((H + 1, ns))
     Z = np.empty((J, n))
     hessians = np.empty((J, n, n))
@@ -1065,11 +1202,11 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
     u = np.zeros((segments, nu))
     x_pred = np.zeros((H + 1, nx))
     for j in range(J):
+        Pj = hessians[j]  # condensed in place: the joint Hessians handed back are these
         Pj[:, :] = 0.0
         qj[:] = 0.0
         _condense_backward(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg, Pj, qj, ws, bw,
                            no_sensitivity)
-        hessians[j] = Pj
         finite = True
         for i in range(n):
             if not np.isfinite(qj[i]):
@@ -1109,7 +1246,7 @@ def solve_blocks(Ad, Bd, cd, x0, x_ref, u_ref, Q, R, Q_f, lo_b, hi_b, states, in
                                                                 g, d, zt, L, y, free)
         if status[j] != NON_FINITE:
             costs[j] = _rollout_one(Ad[j], Bd[j], cd[j], x0[j], x_ref[j], u_ref[j], Q[j], R[j], Q_f[j], seg,
-                                    z.reshape(segments, nb), Xb, e, v)
+                                    z.reshape(segments, nb), Xb, e, v, Bu, ucost)
             for k in range(H + 1):
                 for a in range(ns):
                     if states[j, a] >= 0:
@@ -1499,21 +1636,11 @@ def cholesky_blocks(P):
     J, n = P.shape[0], P.shape[1]
     L = np.zeros((J, n, n))
     ok = np.ones(J, dtype=np.bool_)
+    every = np.arange(n)
     for j in range(J):
-        for a in range(n):
-            for b in range(a + 1):
-                acc = P[j, a, b]
-                for col in range(b):
-                    acc -= L[j, a, col] * L[j, b, col]
-                if a == b:
-                    if not acc > 0.0:
-                        ok[j] = False
-                        break
-                    L[j, a, a] = np.sqrt(acc)
-                else:
-                    L[j, a, b] = acc / L[j, b, b]
-            if not ok[j]:
-                break
+        ok[j], F = _factor(P[j], every, n, L[j])
+        if ok[j]:
+            L[j] = F  # F is L[j] itself below LAPACK_MIN unknowns
     return L, ok
 
 
