@@ -90,7 +90,8 @@ def _segment_workspace(seg, segments, ns, nb):
     """The buffers of :func:`_condense_one`, made once per call of a batched kernel:
     segment starts ``(S + 1,)``, then ``Phi (Lmax + 1, ns, m)``, ``d (Lmax + 1, ns)``,
     ``Q Phi (Lmax, ns, m)``, ``M_L (Lmax + 1, m, m)``, ``My (m, m)`` and four
-    ``(m,)``/``(ns,)`` vectors, ``m = ns + nb``."""
+    ``(m,)``/``(ns,)`` vectors, ``m = ns + nb``, and on blocks of ``BLAS_MIN_STATES`` states or
+    more the ``(m, m)`` product of :func:`_segment_powers` and :func:`_condense_backward`."""
     H = seg.shape[0]
     first = np.zeros(segments + 1, dtype=np.int64)
     for k in range(H):
@@ -103,14 +104,16 @@ def _segment_workspace(seg, segments, ns, nb):
     m = ns + nb
     return (first, np.zeros((Lmax + 1, ns, m)), np.zeros((Lmax + 1, ns)), np.zeros((max(Lmax, 1), ns, m)),
             np.zeros((Lmax + 1, m, m)), np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m), np.empty(ns),
-            np.empty((ns, ns)), np.empty((ns, ns)), np.empty((m, ns)))
+            np.empty((ns, ns)), np.empty((ns, ns)), np.empty((m, ns)),
+            np.empty((m, m)) if ns >= BLAS_MIN_STATES else np.empty((0, 0)))
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
+def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum, T):
     """A segment's step maps for every length ``i = 0 .. Lmax``: ``Phi_i = [A^i,
     sum_{j<i} A^j B]`` (``(ns, m)``), ``d_i = sum_{j<i} A^j c``, ``Q Phi_i`` and the
-    cumulative cost ``M_i = sum_{k<i} Phi_k' Q Phi_k`` (``(m, m)``), ``m = ns + nb``."""
+    cumulative cost ``M_i = sum_{k<i} Phi_k' Q Phi_k`` (``(m, m)``), ``m = ns + nb`` (``T (m, m)``:
+    scratch of the BLAS products, used from ``BLAS_MIN_STATES`` states on)."""
     ns, nb = B.shape
     m = ns + nb
     Lmax = Phi.shape[0] - 1
@@ -120,7 +123,6 @@ def _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum):
     for a in range(ns):
         Phi[0, a, a] = 1.0
     blas = ns >= BLAS_MIN_STATES  # the two products by BLAS (see BLAS_MIN_STATES)
-    T = np.empty((m, m)) if blas else np.empty((0, 0))
     # loops in axpy order (the innermost runs along a row: it vectorizes), zeros of Q
     # (a diagonal weight) and of A skipped
     for i in range(Lmax):
@@ -237,9 +239,9 @@ def _condense_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, G, Gn, WG, 
     S = n // nb
     m = ns + nb
     moving_x = x_ref.shape[0] > 1
-    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e, Ab, An, MA = ws  # t = [f_b; 0], Mt = My t + lin
+    first, Phi, d, QPhi, Mcum, My, lin, t, Mt, e, Ab, An, MA, T = ws  # t = [f_b; 0], Mt = My t + lin
     sens = Mj.shape[0] > 0  # Ab = d x_b / d x0, MA = d Mt / d x0
-    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
+    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum, T)
     for a in range(ns):
         xf[a] = x0[a]
     if sens:
@@ -370,9 +372,9 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     m = ns + nb
     moving_x = x_ref.shape[0] > 1
     first, Phi, d, QPhi, Mcum = ws[0], ws[1], ws[2], ws[3], ws[4]
-    e = ws[9]
+    e, T = ws[9], ws[13]
     sens = Mj.shape[0] > 0
-    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum)
+    _segment_powers(A, B, c, Q, Phi, d, QPhi, Mcum, T)
     # forward: the free response f_s, each segment's cost M_s (My) and M_s t_s + l_s (Mt)
     My, Mt, lin, f, rho, rho_n, V, VPhi, KG, K, Wk, Y, Yn, Hij, Psi, Psn = bw
     for a in range(ns):
@@ -415,7 +417,6 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
     # BLAS products per segment on large blocks: T = Phi' V Phi holds both Phi_x' V Phi_x
     # and Gamma' V Phi)
     blas = ns >= BLAS_MIN_STATES
-    T = np.empty((m, m)) if blas else np.empty((0, 0))
     V[:, :] = Q_f  # VPhi = V [Phi_x, Gamma]; KG = Gamma' VPhi + M_u.: [K_s, the diagonal block]
     for s in range(S - 1, -1, -1):
         L = first[s + 1] - first[s]
@@ -588,33 +589,40 @@ def _condense_backward(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, Pj, qj, ws, bw
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def _factor_lapack(M, idx, m):
+    """:func:`_factor` from ``LAPACK_MIN`` unknowns on: ``potrf`` on the gathered lower
+    triangle (a function of its own: the exception handling stays out of the loop's path)."""
+    if m == M.shape[0]:  # every unknown, in order (idx ascends): M itself, which Numba copies
+        W = M
+    else:
+        W = np.empty((m, m))
+        for a in range(m):  # potrf reads this triangle only (Numba's wrapper: 'U' in F order)
+            ia = idx[a]
+            for b in range(a + 1):
+                W[a, b] = M[ia, idx[b]]
+    try:
+        F = np.linalg.cholesky(W)
+    except Exception:  # noqa: BLE001 - Numba raises LinAlgError: not positive definite
+        return False, W
+    for a in range(m):
+        if not F[a, a] > 0.0:  # a NaN in M leaves NaN on the diagonal, which potrf accepts
+            return False, F
+    return True, F
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def _factor(M, idx, m, L):
     """``(ok, F)``: the lower Cholesky factor ``F[:m, :m]`` of ``M[idx[:m], idx[:m]]``
     (row-major; its strict upper part not read); ``ok`` False if it is not positive
     definite to working precision (or not finite).
 
-    From ``LAPACK_MIN`` unknowns on, LAPACK's ``potrf`` (NumPy's ``cholesky`` in Numba)
-    on the gathered lower triangle, ``F`` a new array: blocked and vectorized, it takes
-    two thirds of the time of the loop below on the 70 unknowns of the 7-joint chain's
-    one block, the copies included (measured). Below, the loop into ``L`` (``F`` is
-    ``L``), which allocates nothing: the small blocks of Coupled Torque."""
+    From ``LAPACK_MIN`` unknowns on, LAPACK's ``potrf`` (NumPy's ``cholesky`` in Numba,
+    :func:`_factor_lapack`), ``F`` a new array: blocked and vectorized, it takes about
+    half the time of the loop below on the 70 unknowns of the 7-joint chain's one block,
+    the copies included (measured). Below, the loop into ``L`` (``F`` is ``L``), which
+    allocates nothing: the small blocks of Coupled Torque."""
     if m >= LAPACK_MIN:
-        if m == M.shape[0]:  # every unknown, in order (idx ascends): M itself, which Numba copies
-            W = M
-        else:
-            W = np.empty((m, m))
-            for a in range(m):  # potrf reads this triangle only (Numba's wrapper: 'U' in F order)
-                ia = idx[a]
-                for b in range(a + 1):
-                    W[a, b] = M[ia, idx[b]]
-        try:
-            F = np.linalg.cholesky(W)
-        except Exception:  # noqa: BLE001 - Numba raises LinAlgError: not positive definite
-            return False, L
-        for a in range(m):
-            if not F[a, a] > 0.0:  # a NaN in M leaves NaN on the diagonal, which potrf accepts
-                return False, L
-        return True, F
+        return _factor_lapack(M, idx, m)
     for a in range(m):
         ia = idx[a]
         for b in range(a + 1):
@@ -852,14 +860,14 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v, Bu, ucos
         X[0, a] = x0[a]
     cost = 0.0
     for k in range(H):
-        xk, xr = X[k], x_ref[k if moving_x else 0]
+        kx = k if moving_x else 0
         if diagonal:
             for a in range(ns):
-                ea = xk[a] - xr[a]
+                ea = X[k, a] - x_ref[kx, a]
                 cost += Q[a, a] * ea * ea
         else:
             for a in range(ns):
-                e[a] = xk[a] - xr[a]
+                e[a] = X[k, a] - x_ref[kx, a]
             for a in range(ns):
                 acc = 0.0
                 for b in range(ns):
@@ -868,9 +876,9 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v, Bu, ucos
         s = seg[k]
         uc = ucost[s]
         if moving_u or uc != uc:
-            ur = u_ref[k if moving_u else 0]
+            ku = k if moving_u else 0
             for a in range(nb):
-                v[a] = U[s, a] - ur[a]
+                v[a] = U[s, a] - u_ref[ku, a]
             uc = 0.0
             for a in range(nb):
                 acc = 0.0
@@ -879,15 +887,14 @@ def _rollout_one(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, U, X, e, v, Bu, ucos
                 uc += v[a] * acc
             ucost[s] = uc
         cost += uc
-        xn, bu = X[k + 1], Bu[s]
         for a in range(ns):
-            acc = bu[a]
+            acc = Bu[s, a]
             for b in range(ns):
-                acc += A[a, b] * xk[b]
-            xn[a] = acc
-    xr = x_ref[H if moving_x else 0]
+                acc += A[a, b] * X[k, b]
+            X[k + 1, a] = acc
+    kx = H if moving_x else 0
     for a in range(ns):
-        e[a] = X[H, a] - xr[a]
+        e[a] = X[H, a] - x_ref[kx, a]
     for a in range(ns):
         acc = 0.0
         for b in range(ns):
