@@ -279,8 +279,9 @@ def run_hil(config, rate: float = 100.0, duration: float = 10.0, solver: str | N
         Seconds before each wake-up that the loop busy-waits instead of sleeping
         (:class:`~slmpc.realtime.clock.MonotonicClock`; 0: it sleeps to the deadline).
         It trims the scheduler's wake-up latency at the price of that much CPU a cycle:
-        two-link CT-QP at 500 Hz on the 2-core VM missed 0.07-0.17 % of its slots with
-        0.3 ms against 0.20-0.43 % without (``benchmarks/bench_hil.py``).
+        two-link CT-QP at 500 Hz on a loaded 2-core Intel VM missed 0.07-0.17 % of its
+        slots with 0.3 ms against 0.20-0.43 % without; on a quiet AMD EPYC VM none either
+        way (``benchmarks/bench_hil.py``).
 
     Returns
     -------
