@@ -182,6 +182,19 @@ def test_taylor_terms_along_take_the_reference_where_the_pd_torque_is_clipped(rn
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(want).max()))
 
 
+def test_chain_taylor_declines_non_finite_terms():
+    """The compiled Taylor terms say ``ok`` False where they are not finite (a velocity
+    whose square overflows), so that the caller takes its reference path."""
+    from slmpc.models._chain_taylor import chain_taylor
+
+    arm = slmpc.robots.planar_chain(3)
+    q, u, none = np.array([0.1, -0.2, 0.3]), np.array([1.0, -2.0, 0.5]), np.zeros(0)
+    for qd, finite in ((np.array([0.5, -1.0, 0.2]), True), (np.array([0.5, 1e200, 0.0]), False)):
+        f, A, B, ok = chain_taylor(arm._M, arm._mu, arm.inertia, arm.friction, arm.g, q, qd, u, none, none, False,
+                                   arm.u_min, arm.u_max)
+        assert ok == finite == bool(np.isfinite(f).all() and np.isfinite(A).all() and np.isfinite(B).all())
+
+
 def test_equilibrium_input_holds_the_goal(any_model, rng):
     x_goal = goal_of(any_model, rng)
     u = any_model.equilibrium_input(x_goal)

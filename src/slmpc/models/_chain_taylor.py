@@ -32,7 +32,9 @@ def chain_taylor(M, mu, inertia, friction, gravity, q, qd, u, kp, kd, compensate
     torque reaches ``tau_min`` or ``tau_max`` (clipped: the caller differentiates
     numerically). ``M``, ``mu``: the chain's link-pair coefficients (see
     ``PlanarChain``). ``ok`` is also False when ``D`` is not positive definite (the
-    caller's NumPy path raises the linear-algebra error).
+    caller's NumPy path raises the linear-algebra error) and when the terms are not
+    finite (checked here: three NumPy reductions in the caller cost more than the rest
+    of its call).
     """
     n = q.shape[0]
     pd = kp.shape[0] > 0
@@ -132,14 +134,14 @@ def chain_taylor(M, mu, inertia, friction, gravity, q, qd, u, kp, kd, compensate
             Jx[n + a, b] = -rest[a, b]
             Jx[n + a, n + b] = -rest[a, n + b]
             Ju[n + a, b] = rest[a, 2 * n + b] * (kp[b] if pd else 1.0)
-    return f, Jx, Ju, True
+    return f, Jx, Ju, bool(np.isfinite(f.sum() + Jx.sum() + Ju.sum()))
 
 
 @njit(cache=True)
 def chain_taylor_along(M, mu, inertia, friction, gravity, X, U, kp, kd, compensate, tau_min, tau_max):
     """:func:`chain_taylor` at each of ``K`` points, ``X (K, 2n)``, ``U (K, n)``: ``(f (K,
-    2n), Jx (K, 2n, 2n), Ju (K, 2n, n), ok (K,))``, ``ok[k]`` as there and also False where
-    the point's terms are not finite (the caller takes its reference path there)."""
+    2n), Jx (K, 2n, 2n), Ju (K, 2n, n), ok (K,))``, ``ok[k]`` as there (False where the
+    point's terms are not finite: the caller takes its reference path there)."""
     K, n = U.shape
     f, Jx, Ju = np.empty((K, 2 * n)), np.empty((K, 2 * n, 2 * n)), np.empty((K, 2 * n, n))
     ok = np.zeros(K, dtype=np.bool_)
@@ -147,5 +149,5 @@ def chain_taylor_along(M, mu, inertia, friction, gravity, X, U, kp, kd, compensa
         fk, Jxk, Juk, okk = chain_taylor(M, mu, inertia, friction, gravity, X[k, :n].copy(), X[k, n:].copy(),
                                          U[k].copy(), kp, kd, compensate, tau_min, tau_max)
         f[k], Jx[k], Ju[k] = fk, Jxk, Juk
-        ok[k] = okk and np.isfinite(fk.sum() + Jxk.sum() + Juk.sum())
+        ok[k] = okk
     return f, Jx, Ju, ok

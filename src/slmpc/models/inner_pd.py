@@ -188,7 +188,7 @@ class InnerPD(Model):
             f, Jx, Ju, ok = chain_taylor(arm._M, arm._mu, arm.inertia, arm.friction, arm.g,
                                          np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]), u, self.kp,
                                          self.kd, own, arm.u_min, arm.u_max)
-            if ok and np.isfinite(f.sum() + Jx.sum() + Ju.sum()):
+            if ok:  # finite, too (the kernel checks)
                 return f, Jx, Ju
         q = x[:n]
         tau = self.kp * (u - q) - self.kd * x[n:] + self._g_hat(q)

@@ -347,7 +347,7 @@ class PlanarChain(RigidArm):
             x = x if x.flags.c_contiguous else np.ascontiguousarray(x)  # then its halves are too
             f, Jx, Ju, ok = chain_taylor(self._M, self._mu, self.inertia, self.friction, self.g, x[:n], x[n:], u,
                                          _NO_GAINS, _NO_GAINS, False, self.u_min, self.u_max)
-            if ok and math.isfinite(f.sum() + Jx.sum() + Ju.sum()):
+            if ok:  # finite, too (the kernel checks)
                 return f, Jx, Ju
         return super().taylor_terms(x, u)
 

@@ -614,10 +614,12 @@ class OCP:
             terms = model.taylor_terms(x, u_start)
             if not (isinstance(terms, tuple) and len(terms) == 3):
                 return None, None
-            f, A, B = (np.ascontiguousarray(t) if isinstance(t, np.ndarray) else t for t in terms)
+            f, A, B = terms
             if not (_float_vector(f, nx) and _float_array(A, (nx, nx)) and _float_array(B, (nx, nu))):
-                return None, None
-            c = f - A @ x - B @ u_start
+                f, A, B = (np.ascontiguousarray(t) if isinstance(t, np.ndarray) else t for t in terms)
+                if not (_float_vector(f, nx) and _float_array(A, (nx, nx)) and _float_array(B, (nx, nu))):
+                    return None, None
+            c = f - A @ x - B @ u_start  # as the linearization stage makes it (the tests compare both paths)
             factorization = None  # the estimator's factorization is the model's, not these
         else:
             factorization = model.factorized(x)

@@ -824,9 +824,9 @@ class QPSolver(Solver):
         if not success:
             return SolveResult(u=u, cost=float(costs.sum()), status=status, message=message,
                                iterations=iterations, solve_time=time.perf_counter() - t0, info=info)
-        return SolveResult(u=u, cost=float(costs.sum()), status=status, message=message,
-                           iterations=iterations, evaluations=0, solve_time=time.perf_counter() - t0,
-                           x_pred=x_pred, blocks=Ub, info=info)
+        return SolveResult(u=u, cost=float(costs[0] if len(costs) == 1 else costs.sum()), status=status,
+                           message=message, iterations=iterations, evaluations=0,
+                           solve_time=time.perf_counter() - t0, x_pred=x_pred, blocks=Ub, info=info)
 
     def _failed(self, problem, z0, status, message, t0, info, iterations=0) -> SolveResult:
         """A failed solve: a finite input inside the bounds (the start point), ``success=False``."""
