@@ -55,6 +55,20 @@ def test_fit_exponent_recovers_a_power_law():
     assert steps.fit_exponent(ns, 0.5 * ns) == pytest.approx(1.0)
 
 
+def test_offset_free_paired_overhead_times_both_controllers_on_one_trajectory():
+    """The paired overhead section on a short run: each filter's controller and the plain
+    one timed step by step, their difference and both solvers' iterations recorded."""
+    from slmpc.bench import offset_free
+    from slmpc.bench.step_breakdown import WARMUP
+
+    out = offset_free.measure_overhead_paired(steps=WARMUP + 12, rounds=1)
+    for name in offset_free.PAIRED:
+        v = out[name]
+        assert v["median"] > 0 and v["plain_median"] > 0 and np.isfinite(v["paired_added_ms"])
+        assert v["iterations_mean"] >= 1 and v["plain_iterations_mean"] >= 1 and np.isfinite(v["final_error"])
+    assert sum(row[1].endswith("on the same states") for row in offset_free.rows({"overhead_paired": out})) == 2
+
+
 def test_offset_free_overhead_section_times_every_filter():
     """The overhead section on a short run: every variant timed, each filter's own update
     timed and split from the controller's share, and the filters' jumps recorded."""

@@ -16,6 +16,12 @@ Sections (each a measure function returning plain data; plots and the table apar
 - ``overhead``: the estimator's share of a Coupled-Torque QP step on the 7-joint chain
   (the task of :mod:`slmpc.bench.step_breakdown`), with and without, interleaved; split
   into the filter's share and the controller's own (:func:`~slmpc.bench.offset_free.measure_overhead`).
+- ``overhead_paired``: the same share on the same states: a controller without an
+  estimator solves each step at the estimate the estimated controller's step gave
+  (:func:`~slmpc.bench.offset_free.measure_overhead_paired`); ``overhead`` compares two
+  closed loops, which on this chain follow different trajectories.
+- ``overhead_iterated``, ``overhead_paired_iterated``: both on the iterated Coupled-Torque
+  step (``coupling_iterations=3``).
 
 ``quick=True`` shrinks every section (for the tests); the figures of the note come
 from the full run: ``python benchmarks/bench_offset_free.py``. ``--section NAME`` runs
@@ -346,7 +352,79 @@ def measure_overhead(steps: int = 300, rounds: int = 3, coupling_iterations: int
             "filter_share_percent": free["added_percent"] - stats[NO_FILTER]["added_percent"]}
 
 
-SECTIONS = ("sweep", "monte_carlo", "panda", "soft", "blocked", "overhead", "overhead_iterated")
+#: the filters of the paired overhead runs (``measure_overhead_paired``)
+PAIRED = (STEADY, "offset-free")
+
+
+def measure_overhead_paired(steps: int = 300, rounds: int = 3, coupling_iterations: int = 0) -> dict:
+    """What the estimator adds to a CT-QP step on the 7-joint chain, on the same states.
+
+    ``measure_overhead`` compares two closed loops, and on this chain, where the frozen
+    coupling oscillates, they follow different trajectories (other states, other solver
+    iterations). Here each filter's controller drives the loop (angles measured), and a
+    controller without an estimator solves the step at the estimate that step gave.
+    The two take turns to go first, so that neither always runs on the caches the other
+    warmed; on the steps the plain one goes first it takes the previous estimate. Both
+    then solve one trajectory's problems, and the difference of their step times is the
+    filter's update plus the controller's offset-free work (the target under ``d`` and
+    ``F d`` in the prediction). Returns, per filter (``PAIRED``): both steps' median and
+    p99 (ms), ``added_percent`` (of the medians), the median of the per-step differences
+    (``paired_added_ms``, ``paired_added_percent``), and both controllers' mean solver
+    iterations (the same work when these agree).
+    """
+    from slmpc.bench.step_breakdown import DT, HORIZON, KD, KP, N_LINKS, SEGMENTS, WARMUP
+
+    arm = slmpc.robots.planar_chain(N_LINKS, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+    model = slmpc.robots.inner_pd(arm, kp=KP, kd=KD)
+    x0 = np.concatenate([np.full(N_LINKS, -0.3), np.zeros(N_LINKS)])
+    goal = np.concatenate([np.full(N_LINKS, 0.2), np.zeros(N_LINKS)])
+    common = {"linearization": "coupled_torque", "solver": "qp", "dt": DT, "horizon": HORIZON,
+              "segments": SEGMENTS, "Q": [100.0] * N_LINKS + [1.0] * N_LINKS, "R": 0.01,
+              "coupling_iterations": coupling_iterations}
+    out = {"coupling_iterations": coupling_iterations}
+    for name in PAIRED:
+        t_est, t_plain, it_est, it_plain = [], [], [], []
+        for _ in range(rounds):
+            estimated = slmpc.MPC(model, estimator=OVERHEAD_VARIANTS[name](model, DT), **common)
+            plain = slmpc.MPC(model, **common)
+            plant, x, state = slmpc.simulation.Plant(model, x0), x0.copy(), x0.copy()
+            for k in range(steps):
+                if k % 2:
+                    t0 = time.perf_counter()
+                    plain.step(state, goal)
+                    t1 = time.perf_counter()
+                    u = estimated.step(x[:N_LINKS], goal)
+                    t2 = time.perf_counter()
+                    te, tp = t2 - t1, t1 - t0
+                else:
+                    t0 = time.perf_counter()
+                    u = estimated.step(x[:N_LINKS], goal)
+                    t1 = time.perf_counter()
+                    state = estimated.estimate.x.copy()
+                    t2 = time.perf_counter()
+                    plain.step(state, goal)
+                    te, tp = t1 - t0, time.perf_counter() - t2
+                state = estimated.estimate.x.copy()
+                if k >= WARMUP:
+                    t_est.append(1e3 * te)
+                    t_plain.append(1e3 * tp)
+                    it_est.append(estimated.records[-1].iterations)
+                    it_plain.append(plain.records[-1].iterations)
+                x = plant.step(u, DT)
+        te, tp = np.array(t_est), np.array(t_plain)
+        base = float(np.median(tp))
+        out[name] = {"median": float(np.median(te)), "p99": float(np.percentile(te, 99)),
+                     "plain_median": base, "plain_p99": float(np.percentile(tp, 99)),
+                     "added_percent": 100 * (float(np.median(te)) / base - 1),
+                     "paired_added_ms": float(np.median(te - tp)),
+                     "paired_added_percent": 100 * float(np.median(te - tp)) / base,
+                     "iterations_mean": float(np.mean(it_est)), "plain_iterations_mean": float(np.mean(it_plain)),
+                     "final_error": float(np.abs(x[:N_LINKS] - goal[:N_LINKS]).max())}
+    return out
+
+
+SECTIONS = ("sweep", "monte_carlo", "panda", "soft", "blocked", "overhead", "overhead_iterated", "overhead_paired",
+            "overhead_paired_iterated")
 
 
 def run(quick: bool = False, sections=SECTIONS, workers: int = 2, progress=None) -> dict:
@@ -358,7 +436,9 @@ def run(quick: bool = False, sections=SECTIONS, workers: int = 2, progress=None)
                "panda": lambda: measure_panda(quick), "soft": lambda: measure_soft(quick),
                "blocked": lambda: measure_blocked(quick),
                "overhead": lambda: measure_overhead(60 if quick else 300, 1 if quick else 3),
-               "overhead_iterated": lambda: measure_overhead(60 if quick else 300, 1 if quick else 2, 3)}
+               "overhead_iterated": lambda: measure_overhead(60 if quick else 300, 1 if quick else 2, 3),
+               "overhead_paired": lambda: measure_overhead_paired(60 if quick else 300, 1 if quick else 3),
+               "overhead_paired_iterated": lambda: measure_overhead_paired(60 if quick else 300, 1 if quick else 2, 3)}
     out = {"quick": quick, "machine": machine_info()}
     for name in sections:
         t0 = time.perf_counter()
@@ -409,6 +489,15 @@ def rows(result: dict) -> list[list[str]]:
                 table.append([name, f"{what}: offset-free, split",
                               f"the controller's own {r['controller_share_percent']:+.1f} % (target under d, F d), "
                               f"the filter's {r['filter_share_percent']:+.1f} %"])
+    for name, what in (("overhead_paired", "CT-QP step, 7 joints"), ("overhead_paired_iterated", "iterated CT-QP (k=3)")):
+        for variant in PAIRED:
+            v = result.get(name, {}).get(variant)
+            if v is None:
+                continue
+            table.append([name, f"{what}: {variant}, on the same states",
+                          f"{v['plain_median']:.3f} -> {v['median']:.3f} ms median ({v['added_percent']:+.1f} %; "
+                          f"per step {v['paired_added_ms'] * 1e3:.1f} us, {v['paired_added_percent']:+.1f} %), "
+                          f"solver iterations {v['plain_iterations_mean']:.2f} / {v['iterations_mean']:.2f}"])
     return table
 
 
