@@ -494,6 +494,40 @@ def test_offset_free_target_from_the_cached_sensitivity_is_the_models_equilibriu
             np.testing.assert_allclose(x_t, x_e, atol=1e-12)
 
 
+def test_offset_free_target_refuses_a_bad_disturbance():
+    """The compiled target names what is wrong: a disturbance that makes the target
+    non-finite (NaN, an overflow) is the model's equilibrium failing; one of the wrong
+    shape is the caller's error."""
+    from slmpc.errors import NonFiniteModelError, ShapeError
+    from slmpc.problem import OCP
+
+    model = slmpc.robots.inner_pd(slmpc.robots.planar_chain(3), kp=5.0, kd=1.0)
+    ocp = OCP.create(model, linearization="coupled_torque")
+    data = ocp.create_data()
+    x_goal = model.goal_state(np.full(3, 0.2))
+    for d in (np.array([0.1, np.nan, 0.0]), np.array([1e308, -1e308, 0.0]) * 10):
+        with pytest.raises(NonFiniteModelError, match="u_target"):
+            ocp.target(data, x_goal, d)
+    with pytest.raises(ShapeError, match="disturbance has shape"):
+        ocp.target(data, x_goal, np.zeros(4))
+    _, u_t = ocp.target(data, x_goal, [0.1, 0.2, 0.3])  # a list: converted
+    np.testing.assert_allclose(u_t, model.equilibrium(x_goal, np.array([0.1, 0.2, 0.3]))[1], atol=1e-12)
+
+
+def test_joint_force_term_is_the_force_matrix_times_the_force(any_model, rng):
+    """``joint_force_term(x, d[, factorization])``, which every linearization adds under an
+    estimated disturbance, against ``joint_force_input(x) @ d`` computed apart."""
+    if any_model.joint_force_input(np.zeros(any_model.nx)) is None:
+        return
+    n = any_model.position_indices.size
+    for _ in range(3):
+        x, d = random_state(any_model, rng, 0.5), rng.standard_normal(n)
+        want = any_model.joint_force_input(x) @ d
+        np.testing.assert_allclose(any_model.joint_force_term(x, d), want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(any_model.joint_force_term(x, d, any_model.factorized(x)), want, rtol=1e-10,
+                                   atol=1e-12)
+
+
 # -- the steady-state filter (gain="steady") ---------------------------------------------------
 @pytest.mark.parametrize("disturbance", ["none", "input"])
 def test_steady_filter_runs_the_riccati_gain(disturbance):

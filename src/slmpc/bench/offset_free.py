@@ -370,7 +370,10 @@ def measure_overhead_paired(steps: int = 300, rounds: int = 3, coupling_iteratio
     ``F d`` in the prediction). Returns, per filter (``PAIRED``): both steps' median and
     p99 (ms), ``added_percent`` (of the medians), the median of the per-step differences
     (``paired_added_ms``, ``paired_added_percent``), and both controllers' mean solver
-    iterations (the same work when these agree).
+    iterations (the same work when these agree). ``same_iterations_*``: the same on the
+    steps where both solvers took as many iterations, which leaves out the closed loop's
+    own effect (an estimate that moves the target moves which bounds the plan meets) and
+    keeps the filter's and the target's cost.
     """
     from slmpc.bench.step_breakdown import DT, HORIZON, KD, KP, N_LINKS, SEGMENTS, WARMUP
 
@@ -412,6 +415,7 @@ def measure_overhead_paired(steps: int = 300, rounds: int = 3, coupling_iteratio
                     it_plain.append(plain.records[-1].iterations)
                 x = plant.step(u, DT)
         te, tp = np.array(t_est), np.array(t_plain)
+        same = np.array(it_est) == np.array(it_plain)  # the steps on which both solvers did the same work
         base = float(np.median(tp))
         out[name] = {"median": float(np.median(te)), "p99": float(np.percentile(te, 99)),
                      "plain_median": base, "plain_p99": float(np.percentile(tp, 99)),
@@ -419,6 +423,12 @@ def measure_overhead_paired(steps: int = 300, rounds: int = 3, coupling_iteratio
                      "paired_added_ms": float(np.median(te - tp)),
                      "paired_added_percent": 100 * float(np.median(te - tp)) / base,
                      "iterations_mean": float(np.mean(it_est)), "plain_iterations_mean": float(np.mean(it_plain)),
+                     "same_iterations_steps": int(same.sum()), "steps": int(same.size),
+                     "same_iterations_median": float(np.median(te[same])),
+                     "same_iterations_plain_median": float(np.median(tp[same])),
+                     "same_iterations_added_ms": float(np.median(te[same] - tp[same])),
+                     "same_iterations_added_percent": 100 * float(np.median(te[same] - tp[same]))
+                     / float(np.median(tp[same])),
                      "final_error": float(np.abs(x[:N_LINKS] - goal[:N_LINKS]).max())}
     return out
 

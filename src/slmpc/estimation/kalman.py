@@ -89,7 +89,7 @@ def _kernels():
     return _kalman_kernels
 
 
-@dataclass
+@dataclass(slots=True)
 class Estimate:
     """The estimator's output for one step.
 

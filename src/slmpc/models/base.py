@@ -295,6 +295,15 @@ class Model(ABC):
         take it from there instead of computing it again."""
         return self.joint_force_input(x)
 
+    def joint_force_term(self, x, d, factorization=None) -> np.ndarray:
+        """``F(x) d`` (``(nx,)``): what a constant joint force ``d`` (``(n,)``) adds to
+        ``x'`` at ``x``, from :meth:`joint_force_from` given the model's ``(A, B, c)``
+        there, else from :meth:`joint_force_input`. Every linearization that carries an
+        estimated disturbance takes it from here, so all round it alike; models whose
+        force enters as a scaled input (:meth:`joint_force_scale`) make no ``F``."""
+        F = self.joint_force_input(x) if factorization is None else self.joint_force_from(x, factorization)
+        return F @ d
+
     def joint_force_scale(self) -> np.ndarray | None:
         """``s`` (``(nu,)``, ``nu = n``) for a model whose joint force enters as its input
         does, scaled: :meth:`joint_force_from` is ``B diag(s)`` for the factorization's

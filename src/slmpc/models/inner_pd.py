@@ -245,6 +245,12 @@ class InnerPD(Model):
         """``B K_p^-1`` (``B = B_0 K_p``): the arm's torque input matrix."""
         return factorization[1] / self.kp
 
+    def joint_force_term(self, x, d, factorization=None) -> np.ndarray:
+        """``B (K_p^-1 d)`` given the factorization (no ``F`` made), else the arm's."""
+        if factorization is None:
+            return self.arm.joint_force_input(x) @ d
+        return factorization[1] @ (d / self.kp)
+
     def joint_force_scale(self) -> np.ndarray:
         """``K_p^-1``: :meth:`joint_force_from` is ``B K_p^-1``."""
         return 1.0 / self.kp

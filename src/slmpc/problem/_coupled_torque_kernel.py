@@ -34,7 +34,7 @@ PADE6 = _PADE6
 
 
 @njit(cache=True)
-def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, coef13, freeze=True):
+def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method, coef, coef13, freeze=True):
     """Eq. (4.4)'s blocks of ``x' = A x + B u + c`` at ``(x, u)`` and their discretization.
 
     With ``freeze=False`` each block's constant is the model's own ``c`` (no coupling
@@ -53,6 +53,10 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, 
     extra : (nx,) array
         A constant added to every block's affine term before discretizing (the joint
         disturbance's ``F d``; zeros without one); not part of the returned ``cb``.
+    force : (nu,) or (0,) array
+        A joint force that enters as the input does, added as ``B force`` to ``extra``
+        (the disturbance of a model whose ``F`` is ``B diag(s)``: ``force = s d``,
+        :meth:`~slmpc.models.base.Model.joint_force_scale`; no ``F`` made); empty for none.
     states, inputs : (J, ns), (J, nb) int arrays
         The block index maps (-1 = padding).
     dt : float
@@ -96,6 +100,14 @@ def coupled_torque_step(A, B, c, x, u, extra, states, inputs, dt, method, coef, 
     for i in range(nu):
         if not np.isfinite(u[i]):
             return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_START
+    if force.shape[0] > 0:
+        total = np.empty(nx)  # extra + B force
+        for i in range(nx):
+            acc = extra[i]
+            for k in range(nu):
+                acc += B[i, k] * force[k]
+            total[i] = acc
+        extra = total
     finite = True
     for j in range(J):
         for a in range(ns):

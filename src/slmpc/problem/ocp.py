@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._validate import bounds_pair, positive_float, positive_int, weight_matrix
+from .._validate import as_array, bounds_pair, positive_float, positive_int, weight_matrix
 from ..discretization import DISCRETIZATIONS, DiscreteBlocks
 from ..errors import ArgumentTypeError, NonFiniteModelError, ParameterError, ShapeError, unknown_option
 from ..linearization import LINEARIZATIONS
@@ -35,6 +35,7 @@ from ..limits import check_ocp
 from ..linearization.blocks import AffineBlocks, BlockIndex, full_block, partition_blocks
 from ..models.base import Model
 from ._coupled_torque_kernel import METHODS, OK, PADE6, PADE13, coupled_torque_step
+from ._target_kernel import offset_target
 from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
@@ -226,6 +227,12 @@ class OCP:
         for arr in blocks.values():
             arr.flags.writeable = False
         data = OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
+        data.no_force = (np.zeros(model.nx), np.zeros(0))
+        scale = model.joint_force_scale() if self.linearization != "taylor" else None
+        if scale is not None:
+            scale = np.ascontiguousarray(scale, dtype=float)
+            if scale.shape == (model.nu,) and model.nu == model.position_indices.size and np.isfinite(scale).all():
+                data.force_scale = scale
         if self.limits != "none":
             x_lo, x_hi = self.state_bounds()
             hard = self.limits == "hard"
@@ -290,13 +297,19 @@ class OCP:
             # clipping to the model's bounds, then to the problem's, is one clip to these
             lo = np.clip(self.model.u_min, self.u_min, self.u_max)
             hi = np.clip(self.model.u_max, self.u_min, self.u_max)
-            data.sensitivity = (key, self.model.equilibrium_sensitivity(x_goal), lo, hi)
+            linear = self.model.equilibrium_sensitivity(x_goal)
+            if linear is not None:  # as the compiled target takes them
+                linear = tuple(np.ascontiguousarray(a, dtype=float) for a in linear)
+            data.sensitivity = (key, linear, lo, hi)
         linear = data.sensitivity[1]
         if linear is not None:  # the equilibrium is linear in d: no solve per step
             u_0, S = linear
-            # np.clip's semantics (lo <= hi here) without its dispatch, which costs more than the rest
-            u_t = np.minimum(np.maximum(u_0 + S @ disturbance, data.sensitivity[2]), data.sensitivity[3])
-            if not math.isfinite(u_t.sum()):  # a finite sum: finite entries
+            u_t = np.empty(u_0.shape[0])
+            d = disturbance if _float_vector(disturbance, S.shape[1]) else as_array(disturbance, "disturbance",
+                                                                                    (S.shape[1],))
+            if not offset_target(u_0, S, d, data.sensitivity[2], data.sensitivity[3], u_t):
+                with np.errstate(all="ignore"):
+                    u_t = u_0 + S @ d
                 require_finite("the model's equilibrium under the disturbance", u_target=u_t)
             return np.asarray(x_goal, dtype=float), u_t
         x_t, u_t = self.model.equilibrium(x_goal, disturbance)
@@ -441,7 +454,7 @@ class OCP:
             full = data.coupled_index
             if full is None:
                 full = data.coupled_index = full_block(self.model.nx, self.model.nu)
-            disc = self._coupled_compiled(full, x, u_start, disturbance, factorization)
+            disc = self._coupled_compiled(data, full, x, u_start, disturbance, factorization)
             if disc is None:
                 return None
             coupled = (disc.Ad, disc.Bd, disc.cd, x[None], x_goal[None, None], u_goal[None, None], self.Q[None],
@@ -492,7 +505,7 @@ class OCP:
             A, B, c = (np.asarray(t, dtype=float) for t in self.model.factorized_along(points))
         if disturbance is not None:
             for k in range(H):
-                c[k] = c[k] + self.model.joint_force_input(points[k]) @ disturbance
+                c[k] = c[k] + self.model.joint_force_term(points[k], disturbance)
         require_finite("the linearization along the trajectory", A=A, B=B, c=c)
         Ad, Bd, cd = DISCRETIZATIONS[self.discretization](A, B, c, self.dt)
         require_finite(f"discretization {self.discretization!r}", Ad=Ad, Bd=Bd, cd=cd)
@@ -510,12 +523,12 @@ class OCP:
         full = data.coupled_index
         if full is None:
             full = data.coupled_index = full_block(self.model.nx, self.model.nu)
-        disc = self._coupled_compiled(full, x, u_start, disturbance, factorization)
+        disc = self._coupled_compiled(data, full, x, u_start, disturbance, factorization)
         if disc is None:  # the NumPy path: what the kernel declines, and the errors it names
             lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
             c = lin.c
             if disturbance is not None:
-                c = c + (self.model.joint_force_from(x, factorization) @ disturbance)[None]
+                c = c + self.model.joint_force_term(x, disturbance, factorization)[None]
             Ad, Bd, cd = DISCRETIZATIONS[self.discretization](lin.A, lin.B, c, self.dt)
             require_finite("the coupled model of iterated Coupled Torque", Ad=Ad, Bd=Bd, cd=cd)
             disc = DiscreteBlocks(np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(cd), full,
@@ -525,7 +538,7 @@ class OCP:
                              self.R[None], Q_f[None], self.u_min[None], self.u_max[None], self.horizon,
                              self.segments, self.model.nx, self.model.nu, u_start, None, 0, *_one_block(path))
 
-    def _coupled_compiled(self, full, x, u_start, disturbance, factorization) -> DiscreteBlocks | None:
+    def _coupled_compiled(self, data: OCPData, full, x, u_start, disturbance, factorization) -> DiscreteBlocks | None:
         """Iterated Coupled Torque's coupled model (Fixed State's, one block) in one call of
         the step kernel, or ``None`` for the NumPy path (input it does not take as it
         comes, a non-finite value)."""
@@ -537,11 +550,11 @@ class OCP:
         A, B, c = factorization
         if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
             return None
-        extra = np.zeros(nx) if disturbance is None else self.model.joint_force_from(x, factorization) @ disturbance
-        if not _float_vector(extra, nx):
+        extra, force = self._force(data, x, disturbance, factorization)
+        if extra is None:
             return None
-        *_, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, full.states, full.inputs, self.dt,
-                                                     method, PADE6, PADE13, False)
+        *_, Ad, Bd, cd, status = coupled_torque_step(A, B, c, x, u_start, extra, force, full.states, full.inputs,
+                                                     self.dt, method, PADE6, PADE13, False)
         return DiscreteBlocks(Ad, Bd, cd, full, self.dt, self.discretization) if status == OK else None
 
     def discrete_model(self, data: OCPData, x: np.ndarray, u_start: np.ndarray,
@@ -567,9 +580,7 @@ class OCP:
         c = lin.c
         if disturbance is not None:
             # a constant over the step: under Coupled Torque part of the frozen coupling
-            F = self.model.joint_force_input(x) if factorization is None else \
-                self.model.joint_force_from(x, factorization)
-            c = c + data.index.gather_state(F @ disturbance)
+            c = c + data.index.gather_state(self.model.joint_force_term(x, disturbance, factorization))
         require_finite(f"linearization {self.linearization!r}", A=lin.A, B=lin.B, c=c)
         Ad, Bd, cd = DISCRETIZATIONS[self.discretization](lin.A, lin.B, c, self.dt)
         require_finite(f"discretization {self.discretization!r}", Ad=Ad, Bd=Bd, cd=cd)
@@ -628,21 +639,31 @@ class OCP:
             A, B, c = factorization
             if not (_float_array(A, (nx, nx)) and _float_array(B, (nx, nu)) and _float_vector(c, nx)):
                 return None, factorization
-        if disturbance is None:
-            extra = np.zeros(nx)
-        else:
-            F = model.joint_force_input(x) if factorization is None else model.joint_force_from(x, factorization)
-            extra = F @ disturbance
-            if not _float_vector(extra, nx):
-                return None, factorization
+        extra, force = self._force(data, x, disturbance, factorization)
+        if extra is None:
+            return None, factorization
         idx = data.index
         coupled = self.linearization == "coupled_torque"
-        *blocks, status = coupled_torque_step(A, B, c, x, u_start, extra, idx.states, idx.inputs, self.dt, method,
-                                              PADE6, PADE13, coupled)
+        *blocks, status = coupled_torque_step(A, B, c, x, u_start, extra, force, idx.states, idx.inputs, self.dt,
+                                              method, PADE6, PADE13, coupled)
         if status != OK:
             return None, factorization
         data.factorization = None if factorization is None else (x, factorization)
         return blocks, factorization
+
+    def _force(self, data: OCPData, x, disturbance, factorization):
+        """The step kernel's ``(extra, force)`` for a ``disturbance``: none, ``force = s d``
+        (``data.force_scale``, with the model's factorization), or ``extra = F d``;
+        ``(None, None)`` where ``F d`` is not a float ``(nx,)`` array."""
+        if disturbance is None:
+            return data.no_force
+        scale = data.force_scale
+        if scale is not None and factorization is not None and _float_vector(disturbance, scale.shape[0]):
+            return data.no_force[0], scale * disturbance
+        extra = self.model.joint_force_term(x, disturbance, factorization)
+        if not _float_vector(extra, self.model.nx):
+            return None, None
+        return extra, data.no_force[1]
 
     def shift(self, data: OCPData, blocks: np.ndarray | None) -> np.ndarray | None:
         """The previous step's plan ``(J, S, nb)`` shifted by one step: the warm start
@@ -690,6 +711,13 @@ class OCPData:
         by blocks, as :meth:`OCP.direct_step` hands them on (a cache).
     coupled_index : BlockIndex or None
         The one-block layout of iterated Coupled Torque's coupled model (made on first use).
+    no_force : tuple
+        ``(zeros (nx,), empty (0,))``: the step kernel's ``extra`` and ``force`` without a
+        disturbance (never written).
+    force_scale : (nu,) array or None
+        The model's :meth:`~slmpc.models.base.Model.joint_force_scale` where the step
+        kernel takes a disturbance as ``force = s d`` (finite, ``nu = n``, a
+        factorization-based linearization), else ``None`` (``extra = F d``).
     state_limits, full_limits : StateLimits or None
         The joint limits in the block layout, and on the full state (one block: the
         nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
@@ -713,6 +741,8 @@ class OCPData:
     coupled_index: BlockIndex | None = None
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
+    no_force: tuple | None = None
+    force_scale: np.ndarray | None = None
 
     @property
     def n_blocks(self) -> int:
