@@ -66,6 +66,9 @@ def test_offset_free_paired_overhead_times_both_controllers_on_one_trajectory():
         v = out[name]
         assert v["median"] > 0 and v["plain_median"] > 0 and np.isfinite(v["paired_added_ms"])
         assert v["iterations_mean"] >= 1 and v["plain_iterations_mean"] >= 1 and np.isfinite(v["final_error"])
+        # the steps with the same solver work: a subset, counted (the first steps' plans agree)
+        assert v["steps"] == 12 and 1 <= v["same_iterations_steps"] <= 12
+        assert np.isfinite(v["same_iterations_added_ms"]) and v["same_iterations_plain_median"] > 0
     assert sum(row[1].endswith("on the same states") for row in offset_free.rows({"overhead_paired": out})) == 2
 
 

@@ -507,7 +507,10 @@ def rows(result: dict) -> list[list[str]]:
             table.append([name, f"{what}: {variant}, on the same states",
                           f"{v['plain_median']:.3f} -> {v['median']:.3f} ms median ({v['added_percent']:+.1f} %; "
                           f"per step {v['paired_added_ms'] * 1e3:.1f} us, {v['paired_added_percent']:+.1f} %), "
-                          f"solver iterations {v['plain_iterations_mean']:.2f} / {v['iterations_mean']:.2f}"])
+                          f"solver iterations {v['plain_iterations_mean']:.2f} / {v['iterations_mean']:.2f}"
+                          + (f"; as many iterations on both ({v['same_iterations_steps']} of {v['steps']} steps): "
+                             f"{v['same_iterations_added_ms'] * 1e3:.1f} us, {v['same_iterations_added_percent']:+.1f} %"
+                             if "same_iterations_steps" in v else "")])
     return table
 
 
