@@ -514,6 +514,24 @@ def test_offset_free_target_refuses_a_bad_disturbance():
     np.testing.assert_allclose(u_t, model.equilibrium(x_goal, np.array([0.1, 0.2, 0.3]))[1], atol=1e-12)
 
 
+def test_compiled_target_gathers_the_target_by_blocks_with_padding(rng):
+    """``offset_target`` writes the clipped target and the same by blocks (padding 0), as
+    NumPy's clip and ``BlockIndex.gather_input`` make them, on a padded layout."""
+    from slmpc.linearization.blocks import BlockIndex
+    from slmpc.problem._target_kernel import offset_target
+
+    inputs = np.array([[0, 2], [1, -1], [3, -1]])
+    index = BlockIndex(states=np.array([[0, 1], [2, -1], [3, 4]]), inputs=inputs, names=("a", "b", "c"))
+    u_0, S, d = rng.standard_normal(4), rng.standard_normal((4, 3)), rng.standard_normal(3)
+    lo, hi = np.full(4, -0.5), np.full(4, 0.5)
+    out, refs = np.empty(4), np.full((3, 1, 2), np.nan)
+    assert offset_target(u_0, S, d, lo, hi, inputs, out, refs)
+    want = np.clip(u_0 + S @ d, lo, hi)
+    np.testing.assert_allclose(out, want, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(refs, index.gather_input(out)[:, None, :])
+    assert not offset_target(u_0, S, np.array([0.0, np.inf, 0.0]), lo, hi, inputs, out, refs)
+
+
 def test_joint_force_term_is_the_force_matrix_times_the_force(any_model, rng):
     """``joint_force_term(x, d[, factorization])``, which every linearization adds under an
     estimated disturbance, against ``joint_force_input(x) @ d`` computed apart."""

@@ -14,10 +14,11 @@ from numba import njit
 
 
 @njit(cache=True)
-def offset_target(u_0, S, d, lo, hi, out):
+def offset_target(u_0, S, d, lo, hi, inputs, out, refs):
     """``out = min(max(u_0 + S d, lo), hi)`` (``u_0, lo, hi, out (nu,)``, ``S (nu, nd)``,
-    ``d (nd,)``; ``lo <= hi``). Returns whether ``u_0 + S d`` is finite (``out`` is then
-    incomplete)."""
+    ``d (nd,)``; ``lo <= hi``) and the same by blocks, ``refs[j, 0, b] = out[inputs[j, b]]``
+    (``inputs (J, nb)``, -1 = padding, which gets 0; ``refs (J, 1, nb)``). Returns whether
+    ``u_0 + S d`` is finite (the outputs are then incomplete)."""
     nu, nd = S.shape
     for i in range(nu):
         acc = u_0[i]
@@ -26,4 +27,9 @@ def offset_target(u_0, S, d, lo, hi, out):
         if not np.isfinite(acc):
             return False
         out[i] = min(max(acc, lo[i]), hi[i])
+    J, nb = inputs.shape
+    for j in range(J):
+        for b in range(nb):
+            r = inputs[j, b]
+            refs[j, 0, b] = out[r] if r >= 0 else 0.0
     return True

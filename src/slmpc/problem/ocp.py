@@ -228,6 +228,7 @@ class OCP:
             arr.flags.writeable = False
         data = OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
         data.no_force = (np.zeros(model.nx), np.zeros(0))
+        data.no_refs = np.zeros((index.n_blocks, 1, index.inputs.shape[1]))
         scale = model.joint_force_scale() if self.linearization != "taylor" else None
         if scale is not None:
             scale = np.ascontiguousarray(scale, dtype=float)
@@ -290,8 +291,14 @@ class OCP:
         """``(x_target, u_target)``: the goal and the input that holds it, under the
         estimated joint ``disturbance`` (:meth:`~slmpc.models.base.Model.equilibrium`); without one, the
         goal and its cached equilibrium input. Clipped to the bounds."""
+        return self._target(data, x_goal, disturbance)[:2]
+
+    def _target(self, data: OCPData, x_goal: np.ndarray, disturbance, refs=None):
+        """:meth:`target` and whether ``refs`` (``(J, 1, nb)``, optional) holds the target
+        input by blocks (the compiled target writes it too: :meth:`direct_step`'s
+        ``u_refs``)."""
         if disturbance is None:
-            return x_goal, self.goal_input(data, x_goal)
+            return x_goal, self.goal_input(data, x_goal), False
         key = np.asarray(x_goal, dtype=float).tobytes()
         if data.sensitivity is None or data.sensitivity[0] != key:
             # clipping to the model's bounds, then to the problem's, is one clip to these
@@ -307,15 +314,17 @@ class OCP:
             u_t = np.empty(u_0.shape[0])
             d = disturbance if _float_vector(disturbance, S.shape[1]) else as_array(disturbance, "disturbance",
                                                                                     (S.shape[1],))
-            if not offset_target(u_0, S, d, data.sensitivity[2], data.sensitivity[3], u_t):
+            filled = refs is not None
+            if not offset_target(u_0, S, d, data.sensitivity[2], data.sensitivity[3], data.index.inputs,
+                                 u_t, refs if filled else data.no_refs):
                 with np.errstate(all="ignore"):
                     u_t = u_0 + S @ d
                 require_finite("the model's equilibrium under the disturbance", u_target=u_t)
-            return np.asarray(x_goal, dtype=float), u_t
+            return np.asarray(x_goal, dtype=float), u_t, filled
         x_t, u_t = self.model.equilibrium(x_goal, disturbance)
         u_t = np.clip(np.asarray(u_t, dtype=float), self.u_min, self.u_max)
         require_finite("the model's equilibrium under the disturbance", x_target=x_t, u_target=u_t)
-        return np.asarray(x_t, dtype=float), u_t
+        return np.asarray(x_t, dtype=float), u_t, False
 
     def reference_window(self, data: OCPData, reference, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(x_path (H + 1, nx), u_path (H, nu))``: a :class:`~slmpc.reference.Reference`
@@ -443,7 +452,9 @@ class OCP:
         if self.nonlinear or data.state_limits is not None or self.linearize_along == "trajectory" \
                 or self.linearization not in LINEARIZATIONS:
             return None
-        x_goal, u_goal = self.target(data, np.asarray(x_goal, dtype=float), disturbance)
+        idx = data.index
+        u_refs = np.empty((idx.n_blocks, 1, idx.inputs.shape[1])) if disturbance is not None else None
+        x_goal, u_goal, gathered = self._target(data, np.asarray(x_goal, dtype=float), disturbance, u_refs)
         Q_f_full, Q_f = self.terminal_weight(data, x_goal, u_goal)
         u_start = u_goal if u_start is None else u_start
         blocks, factorization = self._step_kernel(data, x, u_start, disturbance)
@@ -460,14 +471,18 @@ class OCP:
             coupled = (disc.Ad, disc.Bd, disc.cd, x[None], x_goal[None, None], u_goal[None, None], self.Q[None],
                        self.R[None], Q_f_full[None], self.u_min[None], self.u_max[None])
         data.step_model = None
-        idx = data.index
-        # a fixed goal is gathered once; its target input moves with an estimated disturbance
+        # a fixed goal is gathered once; its target input moves with an estimated
+        # disturbance (then the compiled target gathered it)
         refs = data.direct_refs
-        x_key, u_key = x_goal.tobytes(), u_goal.tobytes()
+        x_key = x_goal.tobytes()
         if refs is None or refs[0] != x_key:
             refs = (x_key, idx.gather_state(x_goal)[:, None, :], None, None)
-        if refs[2] != u_key:
-            refs = (*refs[:2], u_key, idx.gather_input(u_goal)[:, None, :])
+        if gathered:
+            refs = (*refs[:2], None, u_refs)
+        else:
+            u_key = u_goal.tobytes()
+            if refs[2] != u_key:
+                refs = (*refs[:2], u_key, idx.gather_input(u_goal)[:, None, :])
         data.direct_refs = refs
         return blocks[3], blocks[4], blocks[5], idx.gather_state(x), refs[1], refs[3], Q_f, coupled
 
@@ -714,6 +729,8 @@ class OCPData:
     no_force : tuple
         ``(zeros (nx,), empty (0,))``: the step kernel's ``extra`` and ``force`` without a
         disturbance (never written).
+    no_refs : (J, 1, nb) array
+        Scratch for the compiled target's input by blocks when it is not asked for.
     force_scale : (nu,) array or None
         The model's :meth:`~slmpc.models.base.Model.joint_force_scale` where the step
         kernel takes a disturbance as ``force = s d`` (finite, ``nu = n``, a
@@ -742,6 +759,7 @@ class OCPData:
     state_limits: StateLimits | None = None
     full_limits: StateLimits | None = None
     no_force: tuple | None = None
+    no_refs: np.ndarray | None = None
     force_scale: np.ndarray | None = None
 
     @property
