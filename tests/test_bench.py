@@ -86,3 +86,23 @@ def test_offset_free_overhead_section_times_every_filter():
         assert v["estimator_percent"] == pytest.approx(v["filter_share_percent"] + out["controller_share_percent"])
         assert "jumps" in v
     assert any(row[1].endswith(offset_free.PER_JOINT) for row in offset_free.rows({"overhead": out}))
+
+
+def test_coupled_conditioning_explains_where_the_iterations_hold():
+    """The conditioning section on the two chain tasks: the coupled Hessian in the metric
+    of the joints' blocks, and the cost gap the cooperative iterations leave, which never
+    grows (the scheme's promise) and stays inside [0, 1] of the frozen plan's gap. The
+    torque-driven chain is the badly conditioned one: that is why iterated Coupled Torque
+    does not reach there (the coupled-torque guide)."""
+    from slmpc.bench import coupled
+
+    out = coupled.measure_conditioning(quick=True)
+    assert set(out) == {"7-joint chain, inner PD", "7-joint chain, torque"}
+    for r in out.values():
+        assert r["kappa_P"] >= 1 and r["kappa_frozen_blocks"] >= 1 and r["kappa_exact_blocks"] >= 1
+        gaps = [r["gap_after"][k] for k in (1, 2, 3, 30)]
+        assert all(-1e-9 <= g <= 1 + 1e-12 for g in gaps) and all(b <= a + 1e-12 for a, b in zip(gaps, gaps[1:]))
+        assert r["iterations_per_decade"] > 0 and r["frozen_gap"] > 0
+    pd, torque = out["7-joint chain, inner PD"], out["7-joint chain, torque"]
+    assert torque["kappa_frozen_blocks"] > 100 * pd["kappa_frozen_blocks"]
+    assert torque["gap_after"][30] > 0.5 > pd["gap_after"][30]

@@ -11,6 +11,15 @@ Sections:
 - ``scaling``: on planar chains of N = 4 ... 64 joints (one step problem each, under
   the inner PD), the frozen step, the coupled set-up (the full problem condensed once)
   and one cooperative iteration timed apart from it, with fitted exponents in N.
+- ``conditioning``: why the iterations converge fast on some tasks and not at all on
+  others. At each task's start, the coupled problem's Hessian ``P`` against the
+  joints' own blocks the iterations use (each joint's frozen Coupled-Torque Hessian,
+  and, for comparison, ``P``'s own diagonal blocks): the condition number of ``P`` in
+  that block metric, which sets the rate of any method that moves each joint by its own
+  block (unconstrained, block Jacobi with exact line search cuts the cost gap by at
+  worst ``((kappa - 1) / (kappa + 1))^2`` an iteration), and the cost gap to the
+  centralized optimum left after 1, 2, 3 and 30 cooperative iterations from the
+  frozen plan.
 """
 
 from __future__ import annotations
@@ -159,6 +168,77 @@ def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
     return {"sizes": out, "exponents": slope}
 
 
+def _block_metric(var, mask, blocks, n: int) -> np.ndarray:
+    """The block-diagonal ``(n, n)`` matrix of the joints' ``blocks`` (padding left out)."""
+    M = np.zeros((n, n))
+    for j in range(var.shape[0]):
+        keep = mask[j]
+        rows = var[j][keep]
+        M[np.ix_(rows, rows)] = np.asarray(blocks[j])[np.ix_(keep, keep)]
+    return M
+
+
+def measure_conditioning(quick: bool = False) -> dict:
+    """Per task (``_tasks``), at its start state: ``kappa_P`` (the coupled condensed
+    Hessian's condition number), ``kappa_frozen_blocks`` and ``kappa_exact_blocks``
+    (its condition number in the metric of the joints' frozen Coupled-Torque Hessians,
+    which the iterations use, and of its own diagonal blocks: the generalized
+    eigenvalues of ``P v = lambda M v``), ``iterations_per_decade`` (what unconstrained
+    block Jacobi with exact line search needs at worst to cut the cost gap tenfold in the
+    frozen metric, ``ln 10 / (-2 ln((kappa - 1) / (kappa + 1)))``), and ``gap_after``:
+    the cost gap to the centralized box-QP optimum after k cooperative iterations from
+    the frozen plan (:func:`slmpc.solvers.cooperative.cooperate`, the compiled solver's
+    NumPy oracle), as a share of the frozen plan's gap."""
+    import scipy.linalg
+
+    from slmpc.solvers import QPSolver
+    from slmpc.solvers.cooperative import block_variables, cooperate, full_plan
+    from slmpc.solvers.qp import _kernels, condense
+
+    kernels = _kernels()
+
+    def box(P, q, lo, hi, z0):
+        return kernels.box_qp_blocks(np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(lo),
+                                     np.ascontiguousarray(hi), np.array(z0, dtype=float), 1e-10, 1e-12, 500)[0]
+
+    out = {}
+    for task, (model, _, q0, qg, mpc, _) in _tasks(quick).items():
+        x0, goal = model.goal_state(q0), model.goal_state(qg)
+        ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", coupling_iterations=1, **mpc)
+        problem = ctrl.build_problem(x0, goal, ctrl.goal_input(goal))
+        frozen = QPSolver().solve(dataclasses.replace(problem, coupled=None, iterations=0))
+        full = condense(problem.coupled)
+        P, q, const, lo, hi = full.P[0], full.q[0], float(full.const[0]), full.lo[0], full.hi[0]
+        n = q.size
+        var, mask = block_variables(problem.index, problem.segments, model.nu)
+        blocks = np.asarray(frozen.info["block_hessians"])
+        z0 = np.clip(full_plan(frozen.blocks, n, var[mask], mask.ravel()), lo, hi)
+        z_opt = box(P[None], q[None], lo[None], hi[None], z0[None])[0]
+
+        def cost(z):
+            return float(0.5 * z @ P @ z + q @ z + const)
+
+        best = cost(z_opt)
+        gap0 = cost(z0) - best
+        gaps = {}
+        for k in (1, 2, 3, 30):
+            res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks)
+            gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
+        own = P[var[:, :, None], var[:, None, :]]
+        kappa = {}
+        for name, used in (("frozen_blocks", blocks), ("exact_blocks", own)):
+            lam = scipy.linalg.eigh(P, _block_metric(var, mask, used, n), eigvals_only=True)
+            kappa[name] = float(lam[-1] / lam[0])
+        lam = np.linalg.eigvalsh(P)
+        rate = (kappa["frozen_blocks"] - 1.0) / (kappa["frozen_blocks"] + 1.0)
+        out[task] = {"kappa_P": float(lam[-1] / lam[0]), "kappa_frozen_blocks": kappa["frozen_blocks"],
+                     "kappa_exact_blocks": kappa["exact_blocks"],
+                     "iterations_per_decade": float(np.log(10.0) / (-2.0 * np.log(rate))) if rate > 0 else 0.0,
+                     "frozen_gap": gap0, "optimum": best, "gap_after": gaps,
+                     "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
+    return out
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -170,7 +250,8 @@ def run(quick: bool = False, progress=None) -> dict:
     from slmpc.reporting import machine_info
 
     return {"quick": quick, "machine": machine_info(), "convergence": measure_convergence(quick, progress),
-            "scaling": measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5)}
+            "scaling": measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
+            "conditioning": measure_conditioning(quick)}
 
 
 def rows(result: dict) -> list[list[str]]:
@@ -212,6 +293,12 @@ def main(argv=None) -> dict:
     print_table(console, "Time against N (one step problem, best of repeats)",
                 ("N", "frozen step [ms]", "per iteration [ms]", "iterations' set-up [ms]",
                  "condensed set-up [ms]"), scale)
+    cond = [[task, f"{r['kappa_P']:.3g}", f"{r['kappa_frozen_blocks']:.3g}", f"{r['kappa_exact_blocks']:.3g}",
+             f"{r['iterations_per_decade']:.3g}"] + [f"{r['gap_after'][k]:.2g}" for k in (1, 3, 30)]
+            for task, r in result["conditioning"].items()]
+    print_table(console, "Why the iterations hold or not: the coupled Hessian against the joints' blocks (start state)",
+                ("task", "kappa(P)", "kappa, frozen blocks", "kappa, P's blocks", "iterations / decade",
+                 "gap after 1", "after 3", "after 30"), cond, left=(0,))
     console.print(f"wrote {path}")
     return result
 
