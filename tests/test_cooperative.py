@@ -32,18 +32,24 @@ def _box(Pb, qb, lob, hib, zb):
     return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), 1e-12, 1e-13, 500)[0]
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_cost_never_increases_and_approaches_the_centralized_optimum(seed):
-    rng = np.random.default_rng(seed)
-    P, q, lo, hi, var, mask = _random_coupled(rng)
-    z0 = rng.uniform(-1, 1, q.size)
-    run = cooperate(P, q, 0.0, lo, hi, z0, var, mask, 200, _box)
+def _assert_falls_feasibly_to_the_optimum(run, P, q, lo, hi):
+    """Every cost no higher than the last, the plan inside the bounds, and the last cost
+    the centralized box QP's optimum."""
     costs = np.array(run.costs)
     assert np.all(np.diff(costs) <= 1e-12 * np.abs(costs[:-1]).max())
     assert np.all(run.z >= lo - 1e-12) and np.all(run.z <= hi + 1e-12)
     z_opt = box_qp(P[None], q[None], lo[None], hi[None], np.zeros((1, q.size)), 1e-13, 1e-14, 1000)[0][0]
     best = 0.5 * z_opt @ P @ z_opt + q @ z_opt
     assert costs[-1] - best <= 1e-6 * max(1.0, abs(best))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_cost_never_increases_and_approaches_the_centralized_optimum(seed):
+    rng = np.random.default_rng(seed)
+    P, q, lo, hi, var, mask = _random_coupled(rng)
+    z0 = rng.uniform(-1, 1, q.size)
+    run = cooperate(P, q, 0.0, lo, hi, z0, var, mask, 200, _box)
+    _assert_falls_feasibly_to_the_optimum(run, P, q, lo, hi)
     # and each step is at least Stewart et al.'s equal-weights convex combination
     assert all(alpha >= 0 for alpha in run.steps)
 
@@ -298,3 +304,118 @@ def test_compiled_quadratic_is_the_quadratic_form(rng):
         want = 0.5 * z @ P @ z + q @ z
         assert kernels.quadratic(P, q, z) == pytest.approx(want, rel=1e-12, abs=1e-12)
     assert np.isnan(kernels.quadratic(P, q, np.full(n, np.nan)))
+
+
+# -- the mass coordinates (coupling_coordinates="mass") -----------------------------------------
+def _coordinates(rng, nu):
+    """A random lower-triangular change of input variables (as a mass matrix's Cholesky factor)."""
+    T0 = np.tril(0.4 * rng.standard_normal((nu, nu)))
+    T0[np.arange(nu), np.arange(nu)] = rng.uniform(0.5, 1.5, nu)
+    return T0
+
+
+@pytest.mark.parametrize("dense_q, moving, horizon", [(False, False, 12), (True, False, 12), (False, True, 13)])
+def test_mass_blocks_are_the_coupled_hessians_blocks_in_those_coordinates(dense_q, moving, horizon):
+    """``mass_blocks`` (step responses of the model, never the condensed Hessian) against
+    the blocks of ``T' P T`` with ``P`` from the condensing: equal segments (the
+    prefix-sum form) and uneven ones (13 steps on 4 segments: the general form)."""
+    from slmpc.solvers import _qp_kernels as kernels
+
+    rng = np.random.default_rng(21 + dense_q + 2 * moving)
+    model, seg, P, q, const, lo, hi, var, mask = _random_model(rng, dense_q, moving, horizon=horizon)
+    A, B, c, x0, x_ref, u_ref, Q, R, Q_f = model
+    S, nu = seg.max() + 1, B.shape[1]
+    T0 = _coordinates(rng, nu)
+    M, L, ok = kernels.mass_blocks(A, B, Q, R, Q_f, seg, T0, S)
+    T = np.kron(np.eye(S), T0)
+    Pv = T.T @ P @ T
+    assert ok
+    for j in range(nu):
+        np.testing.assert_allclose(M[j], Pv[np.ix_(var[j], var[j])], rtol=1e-10, atol=1e-10 * np.abs(Pv).max())
+        np.testing.assert_allclose(np.tril(L[j]) @ np.tril(L[j]).T, M[j], rtol=1e-10, atol=1e-12 * np.abs(M[j]).max())
+
+
+@pytest.mark.parametrize("with_blocks", [True, False])
+def test_mass_coordinate_iterations_on_the_model_equal_the_numpy_iterations(with_blocks):
+    """``cooperate_model`` with ``T0`` against :func:`cooperate` with ``coordinates``: the
+    same plans, costs and steps; bounds tight enough that the mass step is cut, so that
+    both candidates are taken in turn (with the box best responses given)."""
+    from slmpc.solvers import _qp_kernels as kernels
+    from slmpc.solvers.cooperative import _STALL
+
+    rng = np.random.default_rng(31 + with_blocks)
+    model, seg, P, q, const, lo, hi, var, mask = _random_model(rng, False, False)
+    lo, hi = 0.4 * lo, 0.4 * hi
+    T0 = _coordinates(rng, model[1].shape[1])
+    blocks = _own_blocks(rng, var) if with_blocks else None
+    z0 = rng.uniform(-0.5, 0.5, q.size)
+    eps = (1e-12, 1e-13, 500)
+
+    def box(Pb, qb, lob, hib, zb):
+        return kernels.box_qp_blocks(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps)[0]
+
+    for iterations in (1, 4, 25):
+        ref = cooperate(P, q, const, lo, hi, z0, var, mask, iterations, box, blocks, coordinates=T0)
+        z, costs, steps, done, status, started, cost, X = kernels.cooperate_model(
+            *model, seg, lo, hi, z0, np.zeros(0), np.zeros((0, 0, 0)) if blocks is None else blocks, var, mask,
+            iterations, _STALL, *eps, T0)
+        assert done == ref.iterations and status == 0
+        np.testing.assert_allclose(z, ref.z, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(costs[: done + 1], ref.costs, rtol=1e-10)
+        np.testing.assert_allclose(steps[:done], ref.steps, rtol=1e-7, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_mass_coordinate_iterations_never_raise_the_cost_and_reach_the_optimum(seed):
+    """On random strongly coupled box QPs and random coordinates: every iterate feasible,
+    the cost never up, and the limit the centralized box QP's optimum (the box best
+    responses take over where the mass step is cut at a bound)."""
+    rng = np.random.default_rng(40 + seed)
+    P, q, lo, hi, var, mask = _random_coupled(rng)
+    T0 = _coordinates(rng, var.shape[0])
+    own = P[var[:, :, None], var[:, None, :]]
+    run = cooperate(P, q, 0.0, lo, hi, rng.uniform(-1, 1, q.size), var, mask, 400, _box, own, coordinates=T0)
+    _assert_falls_feasibly_to_the_optimum(run, P, q, lo, hi)
+
+
+def test_mass_coordinates_reach_the_torque_driven_chain_where_input_coordinates_do_not():
+    """The 7-joint chain at torque level (bounds +-150 N m, LQR terminal weight): one
+    cooperative iteration a step in the mass coordinates reaches the goal at about
+    Taylor-QP's closed-loop cost; in the model's own inputs it does not (the coupled
+    Hessian's condition number in the joints' metric is 1e6 there)."""
+    n = 7
+    arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+    options = dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01, u_min=-150.0, u_max=150.0,
+                   terminal="lqr")
+    x0, goal = arm.goal_state(np.full(n, -0.3)), arm.goal_state(np.full(n, 0.2))
+    runs = {}
+    for name, opts in {"taylor": dict(linearization="taylor"),
+                       "input": dict(coupling_iterations=1),
+                       "mass": dict(coupling_iterations=1, coupling_coordinates="mass")}.items():
+        ctrl = slmpc.MPC(arm, solver="qp", **{"linearization": "coupled_torque", **opts}, **options)
+        runs[name] = slmpc.simulate(arm, ctrl, x0, goal, 3.0)
+    assert runs["input"].final_position_error > 0.1
+    assert runs["mass"].final_position_error < 0.02
+    assert runs["mass"].cost <= 1.10 * runs["taylor"].cost
+    assert runs["mass"].summary()["fallback_steps"] == 0
+
+
+def test_coupling_coordinates_are_checked():
+    from slmpc.errors import ArgumentTypeError, UnknownOptionError
+
+    model = slmpc.robots.inner_pd(slmpc.robots.two_link(), kp=5.0, kd=1.0)
+    with pytest.raises(UnknownOptionError, match=r"coupling_coordinates"):
+        slmpc.MPC(model, solver="qp", coupling_iterations=1, coupling_coordinates="massive")
+    with pytest.raises(ParameterError, match=r"with coupling_iterations=0 there are none"):
+        slmpc.MPC(model, solver="qp", coupling_coordinates="mass")
+    with pytest.raises(ArgumentTypeError, match=r"needs solver='qp', got 'ga'"):
+        slmpc.MPC(model, solver="ga", coupling_iterations=1, coupling_coordinates="mass")
+    soft = slmpc.robots.load("king_louie_arm", joints=2)
+    with pytest.raises(ParameterError, match=r"one input per joint"):
+        slmpc.MPC(soft, solver="qp", coupling_iterations=1, coupling_coordinates="mass")
+    ctrl = slmpc.MPC(model, solver="qp", coupling_iterations=1, coupling_coordinates="mass")
+    x = np.array([0.3, -0.2, 0.1, 0.0])
+    T = ctrl.ocp.coordinates(x)  # the arm's mass matrix factor over the PD gains
+    D = slmpc.robots.two_link().mass_matrix(x[:2])
+    np.testing.assert_allclose((5.0 * T) @ (5.0 * T).T, D, rtol=1e-12)
+    assert np.allclose(T, np.tril(T))

@@ -642,6 +642,32 @@ def test_direct_step_equals_the_transcribed_step_offset_free_and_at_torque_level
         assert _assert_same_steps(direct, transcribed, states, goal) == len(states)
 
 
+def test_direct_step_equals_the_transcribed_step_in_mass_coordinates():
+    """Iterated Coupled Torque in the mass coordinates on the torque-driven chain, its
+    bounds met: the direct step (coordinates from ``direct_step``) and the transcribed one
+    (from the problem) give the same commands, plans and iterations, and the NumPy
+    solver (``jit=False``: the oracle on the condensed Hessian) the same commands."""
+    n = 7
+    arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+    options = dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01, u_min=-60.0, u_max=60.0,
+                   terminal="lqr", coupling_iterations=2, coupling_coordinates="mass")
+    direct, transcribed = _direct_and_transcribed(arm, "coupled_torque", **options)
+    x0, goal = arm.goal_state(np.full(n, -0.3)), arm.goal_state(np.full(n, 0.2))
+    plant = slmpc.simulation.Plant(arm, x0)
+    states = []
+    for _ in range(25):
+        states.append(plant.x.copy())
+        plant.step(transcribed.step(plant.x, goal), 0.01)
+    assert transcribed.last_result.info["coupling"]["coordinates"] == "mass"
+    assert np.any(np.abs(np.array([r.u for r in transcribed.records])) >= 60.0 - 1e-9)  # bounds active
+    transcribed.reset()
+    assert _assert_same_steps(direct, transcribed, states, goal) == len(states)
+    numpy = slmpc.MPC(arm, linearization="coupled_torque", solver="qp", jit=False, **options)
+    direct.reset()
+    for x in states[:8]:
+        np.testing.assert_allclose(numpy.step(x, goal), direct.step(x, goal), rtol=1e-7, atol=1e-7)
+
+
 def test_direct_step_is_not_taken_where_the_step_needs_its_problem():
     """Joint limits, another backend and the NumPy solver go through ``transcribe``; a
     Coupled-Torque estimator reads the block model it leaves out. The plain and the

@@ -177,6 +177,12 @@ class MPC:
         apart (:mod:`slmpc.solvers.cooperative`); the iterated form holds on strongly
         coupled chains where the frozen one fails. 0 (default): the thesis's frozen
         coupling exactly.
+    coupling_coordinates : str
+        The inputs the cooperative iterations step each joint in: ``"input"``
+        (default, the model's own) or ``"mass"``, the model's mass-normalized
+        coordinates (:meth:`~slmpc.models.base.Model.input_coordinates`), in which a
+        torque-driven chain's joints are nearly independent (:class:`~slmpc.problem.OCP`);
+        needs ``solver="qp"``.
     time_budget : float or None
         Seconds for the whole step, for an anytime solver (the GAs): the solver gets
         what transcription left of it, less a reserve for what may follow its last
@@ -240,12 +246,13 @@ class MPC:
                  history: int | None = None, time_budget: float | None = None, estimator=None,
                  coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False,
                  terminal: str = "Q_f", q_min=None, q_max=None, qd_max=None, limits: str = "none",
-                 limit_weight=None, **options):
+                 limit_weight=None, coupling_coordinates: str = "input", **options):
         self.ocp = OCP.create(model, linearization=linearization, dt=dt, horizon=horizon, segments=segments,
                               Q=Q, R=R, Q_f=Q_f, u_min=u_min, u_max=u_max, discretization=discretization,
                               integrator=integrator, coupling_iterations=coupling_iterations,
                               linearize_along=linearize_along, terminal=terminal, q_min=q_min, q_max=q_max,
-                              qd_max=qd_max, limits=limits, limit_weight=limit_weight)
+                              qd_max=qd_max, limits=limits, limit_weight=limit_weight,
+                              coupling_coordinates=coupling_coordinates)
         for label, value, choices in (("fallback", fallback, FALLBACKS),
                                       ("on_invalid_state", on_invalid_state, INVALID_STATE_POLICIES),
                                       ("on_error", on_error, ERROR_POLICIES)):
@@ -262,6 +269,9 @@ class MPC:
             raise ArgumentTypeError(
                 f"solver {solver!r} needs a linearized model; linearization='none' (the full nonlinear model) "
                 f"needs one of the solvers {', '.join(repr(n) for n in solvers_for(nonlinear=True))}")
+        if self.ocp.coupling_coordinates != "input" and solver != "qp":
+            raise ArgumentTypeError(f"coupling_coordinates={self.ocp.coupling_coordinates!r} steps the joints by "
+                                    f"Newton steps on the coupled QP; it needs solver='qp', got {solver!r}")
         if self.ocp.coupling_iterations and not cls.capabilities.coupling_iterations:
             raise ArgumentTypeError(
                 f"coupling_iterations needs a solver that iterates the coupling "

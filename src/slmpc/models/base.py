@@ -304,6 +304,15 @@ class Model(ABC):
         F = self.joint_force_input(x) if factorization is None else self.joint_force_from(x, factorization)
         return F @ d
 
+    def input_coordinates(self, x) -> np.ndarray | None:
+        """``T (nu, nu)``: inputs ``u = T v`` in which the joints act on the coupled arm as
+        apart as they can, at state ``x``, or ``None`` (default) for a model without such
+        coordinates. Iterated Coupled Torque with ``coupling_coordinates="mass"`` steps
+        the joints in ``v`` (:mod:`slmpc.solvers.cooperative`). Rigid arms: the lower
+        Cholesky factor of the joint-space mass matrix, ``D(q) = T T'`` (torque inputs);
+        the inner PD: ``K_p^-1`` times the arm's."""
+        return None
+
     def joint_force_scale(self) -> np.ndarray | None:
         """``s`` (``(nu,)``, ``nu = n``) for a model whose joint force enters as its input
         does, scaled: :meth:`joint_force_from` is ``B diag(s)`` for the factorization's

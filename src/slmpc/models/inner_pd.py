@@ -251,6 +251,11 @@ class InnerPD(Model):
             return self.arm.joint_force_input(x) @ d
         return factorization[1] @ (d / self.kp)
 
+    def input_coordinates(self, x) -> np.ndarray:
+        """``K_p^-1 L`` with ``L`` the arm's (the setpoints whose PD torques are the arm's
+        coordinates: :meth:`~slmpc.models.base.Model.input_coordinates`)."""
+        return self.arm.input_coordinates(x) / self.kp[:, None]
+
     def joint_force_scale(self) -> np.ndarray:
         """``K_p^-1``: :meth:`joint_force_from` is ``B K_p^-1``."""
         return 1.0 / self.kp

@@ -157,6 +157,10 @@ class RigidArm(Model):
         """Ones: :meth:`joint_force_from` is ``B`` itself."""
         return np.ones(self.nu)
 
+    def input_coordinates(self, x) -> np.ndarray:
+        """The lower Cholesky factor ``L`` of ``D(q) = L L'`` (:meth:`~slmpc.models.base.Model.input_coordinates`)."""
+        return np.linalg.cholesky(self.mass_matrix(np.asarray(x, dtype=float)[: self.n]))
+
     def joint_force_input(self, x) -> np.ndarray:
         """``[[0], [D^-1(q)]]`` (``(2n, n)``): a joint torque enters as the input does."""
         n = self.n

@@ -46,6 +46,8 @@ LINEARIZE_ALONG = ("start", "trajectory")
 INTEGRATORS = ("rk4", "euler")
 #: where the terminal weight comes from
 TERMINALS = ("Q_f", "lqr")
+#: the input coordinates of the cooperative iterations (coupling_iterations > 0)
+COUPLING_COORDINATES = ("input", "mass")
 #: under terminal="lqr", the weight is made again when the goal's positions moved more than this [rad]
 LQR_REFRESH = 0.05
 
@@ -102,6 +104,16 @@ class OCP:
         Under Coupled Torque: cooperative iterations that lower the coupled
         (Fixed-State) cost after the frozen-coupling solve (:mod:`slmpc.solvers.cooperative`);
         0 (default) is the thesis's frozen coupling exactly.
+    coupling_coordinates : str
+        The inputs the cooperative iterations step each joint in: ``"input"`` (default:
+        the model's own, each joint's best response a box QP on its frozen block) or
+        ``"mass"``: the model's :meth:`~slmpc.models.base.Model.input_coordinates` at the
+        step's state (torques whose joint-space mass matrix is the identity), each joint
+        stepped by Newton's step on its own block of the coupled Hessian there, cut at the
+        bounds (the box step where that cut binds). On a torque-driven chain the joints'
+        inputs are strongly coupled through ``D^-1``; in these coordinates hardly
+        (``benchmarks/bench_coupled.py``, section ``conditioning``). Needs one input per
+        joint, a model that declares the coordinates (rigid arms, the inner PD) and the QP.
     terminal : str
         ``"Q_f"`` (default): the terminal weight is ``Q_f``. ``"lqr"``: it is the
         infinite-horizon cost-to-go of the model linearized at the goal (the solution
@@ -141,13 +153,14 @@ class OCP:
     qd_max: np.ndarray | None = None
     limits: str = "none"
     limit_weight: float | None = None
+    coupling_coordinates: str = "input"
 
     @classmethod
     def create(cls, model: Model, linearization: str = "coupled_torque", dt: float = 0.02, horizon: int = 25,
                segments: int = 5, Q=None, R=None, Q_f=None, u_min=None, u_max=None, discretization: str = "zoh",
                integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start",
                terminal: str = "Q_f", q_min=None, q_max=None, qd_max=None, limits: str = "none",
-               limit_weight=None) -> OCP:
+               limit_weight=None, coupling_coordinates: str = "input") -> OCP:
         """A validated OCP. ``Q`` (default identity), ``R`` (default ``1e-3 I``) and
         ``Q_f`` (default ``Q``) may be scalars, diagonals or full matrices; ``u_min``
         and ``u_max`` default to the model's bounds. With ``limits="soft"`` or
@@ -189,9 +202,10 @@ class OCP:
         if limits != "none" and coupling_iterations:
             raise ParameterError(f"coupling_iterations ({coupling_iterations}) iterate a box-constrained coupled "
                                  f"QP, which has no state limits; with limits={limits!r} use coupling_iterations=0")
+        _check_coordinates(model, coupling_coordinates, coupling_iterations)
         return cls(model, dt, horizon, segments, _frozen(Q), _frozen(R), _frozen(Q_f), _frozen(lo), _frozen(hi),
                    linearization, discretization, integrator, coupling_iterations, linearize_along, terminal,
-                   _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight)
+                   _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight, coupling_coordinates)
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:
@@ -427,7 +441,7 @@ class OCP:
         return LinearProblem(disc, idx.gather_state(x), idx.gather_state(x_goal), idx.gather_input(u_goal),
                              data.Q, data.R, Q_f_blocks, data.lo, data.hi, self.horizon, self.segments,
                              self.model.nx, self.model.nu, u_start, coupled, self.coupling_iterations, *blocks,
-                             state_limits=data.state_limits)
+                             state_limits=data.state_limits, coordinates=self.coordinates(x) if coupled else None)
 
     def direct_step(self, data: OCPData, x: np.ndarray, x_goal: np.ndarray, u_start: np.ndarray | None = None,
                     disturbance: np.ndarray | None = None):
@@ -441,7 +455,8 @@ class OCP:
         ``u_refs (J, 1, nb)``, ``Q_f (J, ns, ns)``; the weights and bounds are
         ``data``'s), the same numbers as the problem's; ``coupled``, under iterated
         Coupled Torque, the coupled problem's ``(Ad, Bd, cd, x0, x_refs, u_refs, Q, R,
-        Q_f, lo, hi)`` (one block), else ``None``. ``None`` where the step needs
+        Q_f, lo, hi)`` (one block) and the iterations' input coordinates
+        (:meth:`coordinates`), else ``None``. ``None`` where the step needs
         :meth:`transcribe`: the nonlinear model, joint limits,
         a linearization along the trajectory, and whatever the compiled step model
         declines (``_step_model_compiled``; the NumPy path then names the
@@ -469,7 +484,7 @@ class OCP:
             if disc is None:
                 return None
             coupled = (disc.Ad, disc.Bd, disc.cd, x[None], x_goal[None, None], u_goal[None, None], self.Q[None],
-                       self.R[None], Q_f_full[None], self.u_min[None], self.u_max[None])
+                       self.R[None], Q_f_full[None], self.u_min[None], self.u_max[None], self.coordinates(x))
         data.step_model = None
         # a fixed goal is gathered once; its target input moves with an estimated
         # disturbance (then the compiled target gathered it)
@@ -680,6 +695,23 @@ class OCP:
             return None, None
         return extra, data.no_force[1]
 
+    def coordinates(self, x: np.ndarray) -> np.ndarray | None:
+        """The cooperative iterations' input coordinates at ``x`` under
+        ``coupling_coordinates="mass"`` (the model's :meth:`~slmpc.models.base.Model.input_coordinates`,
+        ``(nu, nu)``, finite and invertible), else ``None``; ``None`` too where the model's
+        are not (a mass matrix not positive definite there): that step iterates in the
+        model's own inputs."""
+        if self.coupling_coordinates != "mass":
+            return None
+        nu = self.model.nu
+        try:
+            T = np.ascontiguousarray(self.model.input_coordinates(x), dtype=float)
+        except (np.linalg.LinAlgError, ValueError, TypeError):
+            return None
+        if T.shape != (nu, nu) or not math.isfinite(T.sum()) or not np.all(np.abs(np.diag(T)) > 0.0):
+            return None
+        return T
+
     def shift(self, data: OCPData, blocks: np.ndarray | None) -> np.ndarray | None:
         """The previous step's plan ``(J, S, nb)`` shifted by one step: the warm start
         (``None`` when there is none or its layout does not match)."""
@@ -769,6 +801,27 @@ class OCPData:
     @property
     def block_inputs(self) -> int:
         return self.lo.shape[1]
+
+
+def _check_coordinates(model: Model, coordinates, iterations: int) -> None:
+    """``coupling_coordinates`` checked: a known value; ``"mass"`` with iterations to
+    run, one input per joint (in order) and a model that declares the coordinates."""
+    if not isinstance(coordinates, str) or coordinates not in COUPLING_COORDINATES:
+        raise unknown_option("coupling_coordinates", coordinates, COUPLING_COORDINATES)
+    if coordinates == "input":
+        return
+    if not iterations:
+        raise ParameterError("coupling_coordinates='mass' sets the inputs of the cooperative iterations; with "
+                             "coupling_iterations=0 there are none (set coupling_iterations >= 1)")
+    inputs = partition_blocks(model.partition).inputs
+    if inputs.shape != (model.nu, 1) or not np.array_equal(inputs[:, 0], np.arange(model.nu)):
+        raise ParameterError(f"coupling_coordinates='mass' needs one input per joint, in order; model "
+                             f"{model.name!r} has {model.nu} inputs on {inputs.shape[0]} joints")
+    x = model.goal_state(np.zeros(model.position_indices.size))
+    T = model.input_coordinates(x)
+    if T is None or np.shape(T) != (model.nu, model.nu):
+        raise ParameterError(f"coupling_coordinates='mass' needs the model's input_coordinates; model "
+                             f"{model.name!r} declares none (rigid arms and the inner PD do)")
 
 
 def _float_vector(v, n: int) -> bool:

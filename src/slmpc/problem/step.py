@@ -157,6 +157,9 @@ class LinearProblem(StepProblem):
     state_limits : StateLimits or None
         Joint position and speed limits on the predicted block states
         (:mod:`slmpc.problem.limits`); the rollout's cost carries their penalty.
+    coordinates : (nu, nu) array or None
+        Under ``coupling_coordinates="mass"``: the model's input coordinates at the
+        step's state, in which the cooperative iterations step the joints.
     """
 
     model: DiscreteBlocks
@@ -178,6 +181,7 @@ class LinearProblem(StepProblem):
     x_path: np.ndarray | None = None
     u_path: np.ndarray | None = None
     state_limits: StateLimits | None = None
+    coordinates: np.ndarray | None = None
 
     @property
     def index(self) -> BlockIndex:

@@ -1456,8 +1456,163 @@ def _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, U, X, g
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def mass_blocks(A, B, Q, R, Q_f, seg, T0, S):
+    """The coupled Hessian's diagonal blocks in the coordinates ``v`` of ``z = (I_S kron T0) v``
+    (``T0 (nu, nu)``: :meth:`~slmpc.models.base.Model.input_coordinates`), one ``(S, S)``
+    block per column of ``T0`` (a joint's input in those coordinates), and their lower
+    Cholesky factors, without the coupled problem condensed.
+
+    The model is time-invariant, so a joint's input held over a segment's steps
+    ``[t0, t1)`` moves the states by ``g_s(k) = r(k - t0) - r(k - t1)``, with ``r(m) =
+    sum_(i<m) A^i b`` its step response (``b = B T0[:, j]``, ``r(m <= 0) = 0``): one
+    recursion per joint (``O(H ns^2)``). The blocks' entries are ``2 (sum_(0<k<H) g_s' Q
+    g_t + g_s(H)' Q_f g_t(H))``, plus ``2 n_s b_R`` on the diagonal (``n_s`` the segment's
+    steps, ``b_R = T0[:, j]' R T0[:, j]``). With segments of equal length ``l`` every
+    ``g_s`` is ``g_0`` shifted by ``s l``, so the entry of ``(s, s + tau)`` is a prefix
+    sum of ``g_0(k)' Q g_0(k - tau l)``: ``O(S H ns)`` per joint instead of
+    ``O(S^2 H ns)``.
+
+    Returns ``(M (nu, S, S), L (nu, S, S), ok)``: ``ok`` False where a block is not
+    positive definite (``L`` then incomplete)."""
+    ns, nu = B.shape
+    H = seg.shape[0]
+    t0 = np.zeros(S, dtype=np.int64)
+    t1 = np.zeros(S, dtype=np.int64)
+    for k in range(H - 1, -1, -1):
+        t0[seg[k]] = k
+    for k in range(H):
+        t1[seg[k]] = k + 1
+    ell = t1[0] - t0[0]
+    equal = True
+    for s in range(S):
+        equal = equal and t1[s] - t0[s] == ell
+    diagonal = True
+    for a in range(ns):
+        for b in range(ns):
+            diagonal = diagonal and (a == b or Q[a, b] == 0.0)
+    step = np.zeros((H + 1, ns))
+    G = np.empty((1 if equal else S, H + 1, ns))
+    W = np.empty((1 if equal else S, H + 1, ns))  # Q g (zero at k = 0 and k = H)
+    term = np.empty((S, ns))  # Q_f g_s(H)
+    bw = np.empty(ns)
+    M = np.zeros((nu, S, S))
+    L = np.zeros((nu, S, S))
+    every = np.arange(S)
+    ok = True
+    for j in range(nu):
+        for a in range(ns):
+            acc = 0.0
+            for b in range(nu):
+                acc += B[a, b] * T0[b, j]
+            bw[a] = acc
+        for m in range(H):  # the step response r(m + 1) = A r(m) + b
+            for a in range(ns):
+                acc = bw[a]
+                for b in range(ns):
+                    acc += A[a, b] * step[m, b]
+                step[m + 1, a] = acc
+        for s in range(G.shape[0]):
+            for k in range(H + 1):
+                i1, i2 = k - t0[s], k - t1[s]
+                for a in range(ns):
+                    G[s, k, a] = (step[i1, a] if i1 > 0 else 0.0) - (step[i2, a] if i2 > 0 else 0.0)
+            for k in range(H + 1):
+                for a in range(ns):
+                    acc = 0.0
+                    if 0 < k < H:
+                        if diagonal:
+                            acc = Q[a, a] * G[s, k, a]
+                        else:
+                            for b in range(ns):
+                                acc += Q[a, b] * G[s, k, b]
+                    W[s, k, a] = acc
+        for s in range(S):  # the terminal state's share: Q_f g_s(H)
+            i1, i2 = H - t0[s], H - t1[s]
+            for a in range(ns):
+                acc = 0.0
+                for b in range(ns):
+                    gb = (step[i1, b] if i1 > 0 else 0.0) - (step[i2, b] if i2 > 0 else 0.0)
+                    acc += Q_f[a, b] * gb
+                term[s, a] = acc
+        if equal:
+            for tau in range(S):
+                shift = tau * ell
+                running = 0.0
+                # entry (s, s + tau) = sum over k' in (shift, H - 1 - s l] of g_0(k') . Q g_0(k' - shift)
+                for kk in range(shift + 1, H):
+                    for a in range(ns):
+                        running += G[0, kk, a] * W[0, kk - shift, a]
+                    rest = H - 1 - kk  # = s l for the entries this prefix ends
+                    if rest % ell == 0:
+                        s0 = rest // ell
+                        if s0 + tau < S:
+                            M[j, s0, s0 + tau] = 2.0 * running
+                            M[j, s0 + tau, s0] = 2.0 * running
+        else:
+            for s in range(S):
+                for t in range(s, S):
+                    acc = 0.0
+                    for k in range(max(t0[s], t0[t]) + 1, H):  # both zero before their segments
+                        for a in range(ns):
+                            acc += G[s, k, a] * W[t, k, a]
+                    M[j, s, t] = 2.0 * acc
+                    M[j, t, s] = 2.0 * acc
+        bR = 0.0
+        for a in range(nu):
+            for b in range(nu):
+                bR += T0[a, j] * R[a, b] * T0[b, j]
+        for s in range(S):
+            i1, i2 = H - t0[s], H - t1[s]
+            for t in range(s, S):
+                acc = 0.0
+                for a in range(ns):
+                    gb = (step[i1, a] if i1 > 0 else 0.0) - (step[i2, a] if i2 > 0 else 0.0)
+                    acc += gb * term[t, a]
+                M[j, s, t] += 2.0 * acc
+                if t != s:
+                    M[j, t, s] += 2.0 * acc
+            M[j, s, s] += 2.0 * (t1[s] - t0[s]) * bR
+        factored, F = _factor(M[j], every, S, L[j])
+        if factored:
+            L[j] = F  # F is L[j] itself below LAPACK_MIN unknowns
+        ok = ok and factored
+    return M, L, ok
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _mass_direction(T0, L, g, S, dv, d):
+    """The joints' steps in the coordinates of :func:`mass_blocks`: ``dv_j = -M_j^-1 (T' g)_j``
+    (each joint's Newton step on its own block, the others held), ``d = T dv`` (``n``)."""
+    nu = T0.shape[0]
+    for i in range(d.shape[0]):
+        d[i] = 0.0
+    for j in range(nu):
+        for s in range(S):  # (T' g)[s, j]
+            acc = 0.0
+            for i in range(nu):
+                acc += T0[i, j] * g[s * nu + i]
+            dv[s] = -acc
+        _substitute(L[j], S, dv)
+        for s in range(S):
+            for i in range(nu):
+                d[s * nu + i] += T0[i, j] * dv[s]
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _feasible_step(z, d, lo, hi):
+    """The largest ``alpha >= 0`` with ``lo <= z + alpha d <= hi`` (``inf`` when unlimited)."""
+    alpha = np.inf
+    for i in range(z.shape[0]):
+        if d[i] > 0.0:
+            alpha = min(alpha, (hi[i] - z[i]) / d[i])
+        elif d[i] < 0.0:
+            alpha = min(alpha, (lo[i] - z[i]) / d[i])
+    return max(alpha, 0.0)
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_warm, blocks, var, mask, iterations,
-                    stall, eps_abs, eps_rel, max_iter):
+                    stall, eps_abs, eps_rel, max_iter, T0=np.zeros((0, 0))):
     """The cooperative iterations of :func:`cooperate_blocks` on the coupled model itself,
     without its condensed Hessian: each gradient and curvature by an adjoint pass
     (:func:`_adjoint_pass`, ``O(H ns^2)``), the joints' Hessians given (``blocks``,
@@ -1474,9 +1629,18 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     z_warm : (n,) or (0,) array
         The last step's plan shifted, taken instead of ``z0`` where it is finite and its
         coupled cost is lower (as ``QPSolver._cooperate_on``); ``(0,)``: none.
-    blocks : (J, m, m) array
+    blocks : (J, m, m) or (0, m, m) array
+        The joints' Hessians of their box best responses (empty: none, with ``T0``).
     var, mask, iterations, stall, eps_abs, eps_rel, max_iter
         As :func:`cooperate_blocks`.
+    T0 : (nu, nu) or (0, 0) array
+        The input coordinates ``z = (I_S kron T0) v`` of ``coupling_coordinates="mass"``
+        (one input per joint): every iteration first takes the joints' Newton steps on
+        their own blocks in ``v`` (:func:`mass_blocks`, :func:`_mass_direction`), with
+        an exact line search cut where the plan meets a bound; where that cut binds and
+        ``blocks`` are given, the box best responses' step too, and the lower of the two.
+        Either keeps the plan feasible and never raises the cost. Empty: the box best
+        responses alone (the Stewart et al. iteration).
 
     Returns
     -------
@@ -1494,8 +1658,16 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     n = lo.shape[0]
     S = n // nu
     J, m = var.shape
-    Pb, lob, hib = _joint_blocks(np.zeros((0, 0)), blocks, lo, hi, var, mask)
+    boxed = blocks.shape[0] == J
+    Pb, lob, hib = _joint_blocks(np.zeros((0, 0)), blocks if boxed else np.zeros((J, m, m)), lo, hi, var, mask)
     work = _response_workspace(m)
+    mass = T0.shape[0] == nu
+    if mass:
+        _, Lm, mass = mass_blocks(A, B, Q, R, Q_f, seg, T0, S)
+    else:
+        Lm = np.zeros((0, 0, 0))
+    dv, d2 = np.empty(S), np.empty(n)
+    Xd2, Pd2 = np.empty((H + 1, ns)), np.empty((S, nu))
     AT = np.ascontiguousarray(A.T)
     diagonal = True
     for a in range(ns):
@@ -1526,23 +1698,47 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     costs, steps = np.zeros(iterations + 1), np.zeros(max(iterations, 1))
     costs[0] = cost
     done, status = 0, 0
+    Pd2f = Pd2.reshape(n)
     for _ in range(iterations):
-        status = max(status, _best_responses(Pb, lob, hib, gf, z, var, mask, d, work, eps_abs, eps_rel, max_iter))
-        half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd, pw,
-                             0.0)
-        curvature, slope = 2.0 * half, 0.0
-        for i in range(n):
-            slope += gf[i] * d[i]
-        alpha = _convex_step(curvature, slope, stall)
+        alpha, slope, curvature, cut = 0.0, 0.0, 0.0, True
+        if mass:  # the joints' Newton steps in the mass coordinates, cut at the bounds
+            _mass_direction(T0, Lm, gf, S, dv, d2)
+            half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d2.reshape((S, nu)), Xd2,
+                                 Pd2, pw, 0.0)
+            curvature = 2.0 * half
+            for i in range(n):
+                slope += gf[i] * d2[i]
+            if curvature > 0.0 and slope < 0.0:
+                exact = -slope / curvature
+                alpha = min(exact, _feasible_step(z, d2, lo, hi))
+                cut = alpha < exact
+                if alpha < stall:
+                    alpha = 0.0
+        use_box = boxed and cut
+        if use_box:
+            status = max(status, _best_responses(Pb, lob, hib, gf, z, var, mask, d, work, eps_abs, eps_rel,
+                                                 max_iter))
+            half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd,
+                                 pw, 0.0)
+            curvature_b, slope_b = 2.0 * half, 0.0
+            for i in range(n):
+                slope_b += gf[i] * d[i]
+            alpha_b = _convex_step(curvature_b, slope_b, stall)
+            # the lower of the two (the change of a quadratic along each step is exact)
+            use_box = alpha_b > 0.0 and (alpha == 0.0 or alpha_b * slope_b + 0.5 * alpha_b * alpha_b * curvature_b
+                                         < alpha * slope + 0.5 * alpha * alpha * curvature)
+            if use_box:
+                alpha, slope, curvature = alpha_b, slope_b, curvature_b
         if alpha == 0.0:
             break
+        step, dX, dP = (d, Xd, Pdf) if use_box else (d2, Xd2, Pd2f)
         # the states and the gradient are affine in the plan: x + alpha dx, g + alpha P d
         for i in range(n):
-            z[i] = min(max(z[i] + alpha * d[i], lo[i]), hi[i])
-            gf[i] += alpha * Pdf[i]
+            z[i] = min(max(z[i] + alpha * step[i], lo[i]), hi[i])
+            gf[i] += alpha * dP[i]
         for k in range(H + 1):
             for a in range(ns):
-                X[k, a] += alpha * Xd[k, a]
+                X[k, a] += alpha * dX[k, a]
         steps[done] = alpha
         done += 1
         cost += alpha * slope + 0.5 * alpha * alpha * curvature

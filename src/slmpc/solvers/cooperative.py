@@ -89,7 +89,7 @@ def full_plan(blocks: np.ndarray, n: int, targets: np.ndarray, sources: np.ndarr
 
 def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np.ndarray, z0: np.ndarray,
               var: np.ndarray, mask: np.ndarray, iterations: int, box_solver,
-              blocks: np.ndarray | None = None) -> CooperativeResult:
+              blocks: np.ndarray | None = None, coordinates: np.ndarray | None = None) -> CooperativeResult:
     """Run ``iterations`` cooperative iterations from the plan ``z0``.
 
     Parameters
@@ -110,6 +110,13 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
         Torque's, the joint alone: what the solver passes); default ``P``'s diagonal
         blocks (the exact best response). Any positive definite choice keeps the
         cost non-increasing and the centralized optimum as the only fixed point.
+    coordinates : (nu, nu) array, optional
+        ``T0`` of ``coupling_coordinates="mass"`` (one input per joint, ``var[j, s] =
+        s nu + j``): each iteration first steps every joint by Newton's step on its own
+        block of the Hessian in ``v`` (``z = (I_S kron T0) v``), along an exact line
+        search cut where the plan meets a bound; where the cut binds, the box best
+        responses' step too (not without ``blocks``), and the lower of the two
+        (:func:`slmpc.solvers._qp_kernels.cooperate_model` compiled).
     """
     z = np.clip(np.asarray(z0, dtype=float), lo, hi)
     J, m = var.shape
@@ -125,24 +132,46 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
     def cost(v):
         return float(0.5 * v @ P @ v + q @ v + const)
 
+    boxed = blocks is not None or coordinates is None
+    if coordinates is not None:
+        T = np.kron(np.eye(m), np.asarray(coordinates, dtype=float))
+        Pv = T.T @ P @ T
+        mass = [Pv[np.ix_(var[j], var[j])] for j in range(J)]
     costs, steps = [cost(z)], []
     done = 0
     for _ in range(iterations):
         g = P @ z + q
-        zb = np.where(mask, z[var], 0.0)
-        # joint j's own cost with the others held: 1/2 v'P_jj v + (g_j - P_jj z_j)'v
-        qb = np.where(mask, g[var], 0.0) - np.einsum("jab,jb->ja", Pb, zb)
-        best = box_solver(Pb, qb, lob, hib, zb)
-        d = np.zeros_like(z)
-        np.add.at(d, var[mask], (best - zb)[mask])
-        curvature = float(d @ P @ d)
-        slope = float(g @ d)
-        if curvature <= 0.0 or slope >= 0.0:
+        alpha, slope, curvature, cut, d = 0.0, 0.0, 0.0, True, None
+        if coordinates is not None:  # the joints' Newton steps in v, cut at the bounds
+            gv = T.T @ g
+            dv = np.zeros_like(z)
+            for j in range(J):
+                dv[var[j]] = -np.linalg.solve(mass[j], gv[var[j]])
+            d = T @ dv
+            curvature, slope = float(d @ P @ d), float(g @ d)
+            if curvature > 0.0 and slope < 0.0:
+                exact = -slope / curvature
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    room = np.where(d > 0, (hi - z) / d, np.where(d < 0, (lo - z) / d, np.inf))
+                alpha = min(exact, max(float(room.min()), 0.0))
+                cut = alpha < exact
+                alpha = alpha if alpha >= _STALL else 0.0
+        if boxed and cut:
+            zb = np.where(mask, z[var], 0.0)
+            # joint j's own cost with the others held: 1/2 v'P_jj v + (g_j - P_jj z_j)'v
+            qb = np.where(mask, g[var], 0.0) - np.einsum("jab,jb->ja", Pb, zb)
+            best = box_solver(Pb, qb, lob, hib, zb)
+            d_box = np.zeros_like(z)
+            np.add.at(d_box, var[mask], (best - zb)[mask])
+            curvature_b, slope_b = float(d_box @ P @ d_box), float(g @ d_box)
+            alpha_b = min(1.0, -slope_b / curvature_b) if curvature_b > 0.0 and slope_b < 0.0 else 0.0
+            alpha_b = alpha_b if alpha_b >= _STALL else 0.0
+            if alpha_b > 0.0 and (alpha == 0.0 or alpha_b * slope_b + 0.5 * alpha_b**2 * curvature_b
+                                  < alpha * slope + 0.5 * alpha**2 * curvature):
+                alpha, d = alpha_b, d_box
+        if alpha == 0.0:
             break
-        alpha = min(1.0, -slope / curvature)
-        if alpha < _STALL:
-            break
-        z = np.clip(z + alpha * d, lo, hi)  # a convex combination: inside the bounds already
+        z = np.clip(z + alpha * d, lo, hi)  # inside the bounds already (a convex combination, or cut)
         done += 1
         costs.append(cost(z))
         steps.append(alpha)

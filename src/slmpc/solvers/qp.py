@@ -333,6 +333,7 @@ def box_qp(P, q, lo, hi, z0, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_
 #: "no warm plan" / "no joint Hessians given" for the cooperative kernels
 _NO_PLAN = np.zeros(0)
 _NO_BLOCKS = np.zeros((0, 0, 0))
+_NO_COORDINATES = np.zeros((0, 0))
 
 
 @lru_cache(maxsize=1)
@@ -549,10 +550,11 @@ class QPSolver(Solver):
         m = full.model
         coupled = (m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R, full.Q_f, full.lo, full.hi)
         return self._cooperate_on(coupled, problem.index, full.horizon, problem.segments, problem.iterations, frozen,
-                                  t0, warm, full)
+                                  t0, warm, full, problem.coordinates)
 
     def _cooperate_on(self, coupled: tuple, index, horizon: int, S: int, iterations: int, frozen: SolveResult,
-                      t0: float, warm=None, full: LinearProblem | None = None) -> SolveResult:
+                      t0: float, warm=None, full: LinearProblem | None = None,
+                      coordinates: np.ndarray | None = None) -> SolveResult:
         """:meth:`_cooperate` on the coupled problem's arrays ``(Ad, Bd, cd, x0, x_refs,
         u_refs, Q, R, Q_f, lo, hi)`` (one block) and the frozen step's block layout
         ``index``; ``full``, the coupled problem itself, for the NumPy path (``jit=False``)
@@ -564,7 +566,9 @@ class QPSolver(Solver):
         without state limits, the iterations run on the coupled model itself
         (``_qp_kernels.cooperate_model``: adjoint passes, the coupled problem never
         condensed); otherwise on its condensed Hessian (``cooperate_blocks``, or
-        :func:`~slmpc.solvers.cooperative.cooperate` in NumPy), the same iterates."""
+        :func:`~slmpc.solvers.cooperative.cooperate` in NumPy), the same iterates.
+        ``coordinates``: the input coordinates of ``coupling_coordinates="mass"``
+        (:meth:`OCP.coordinates <slmpc.problem.ocp.OCP.coordinates>`), or ``None``."""
         Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, full_lo, full_hi = coupled
         nu = Bd.shape[2]
         seg = segment_layout(horizon, S)[0]
@@ -587,11 +591,13 @@ class QPSolver(Solver):
         start, started = frozen.u.reshape(-1), "frozen"
         shifted = None if warm is None else full_plan(warm, S * nu, layout[4], layout[5])
         cost = None
-        if jit and blocks is not None and (full is None or full.state_limits is None):
+        mass = coordinates is not None
+        if jit and (blocks is not None or mass) and (full is None or full.state_limits is None):
             # the kernel clips the warm plan and takes it only where it is finite
             z, costs, steps, done, _, from_warm, cost, x_pred = _kernels().cooperate_model(
                 Ad[0], Bd[0], cd[0], x0[0], x_refs[0], u_refs[0], Q[0], R[0], Q_f[0], seg, lo, hi, start,
-                _NO_PLAN if shifted is None else shifted, blocks, var, mask, iterations, _STALL, *eps, self.max_iter)
+                _NO_PLAN if shifted is None else shifted, _NO_BLOCKS if blocks is None else blocks, var, mask,
+                iterations, _STALL, *eps, self.max_iter, _NO_COORDINATES if coordinates is None else coordinates)
             run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
             started = "warm" if from_warm else started
             U = z.reshape(S, nu)  # inside the bounds: the kernel's iterates are clipped
@@ -618,7 +624,8 @@ class QPSolver(Solver):
                 def box(Pb, qb, lob, hib, zb):
                     return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
-                run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box, blocks)
+                run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box, blocks,
+                                coordinates)
             U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
             if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
                 costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
@@ -627,7 +634,8 @@ class QPSolver(Solver):
                 cost, x_pred = full.predict(U[None])
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
                                            "frozen_block_cost": frozen.cost, "start": started,
-                                           "joint_hessians": "frozen blocks" if blocks is not None else "coupled"})
+                                           "joint_hessians": "frozen blocks" if blocks is not None else "coupled",
+                                           "coordinates": "mass" if mass else "input"})
         return SolveResult(u=U, cost=cost, status=frozen.status,
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
@@ -801,8 +809,8 @@ class QPSolver(Solver):
         if not result.success:
             return None
         if coupled is not None:  # iterated Coupled Torque, from the frozen plan as in solve
-            result = self._cooperate_on(coupled, data.index, ocp.horizon, ocp.segments, ocp.coupling_iterations,
-                                        result, t0, None if cold else z0)
+            result = self._cooperate_on(coupled[:11], data.index, ocp.horizon, ocp.segments, ocp.coupling_iterations,
+                                        result, t0, None if cold else z0, coordinates=coupled[11])
         return result
 
     def _solve_blocks(self, Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, lo, hi, index, horizon: int, S: int,
