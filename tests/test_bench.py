@@ -106,3 +106,9 @@ def test_coupled_conditioning_explains_where_the_iterations_hold():
     pd, torque = out["7-joint chain, inner PD"], out["7-joint chain, torque"]
     assert torque["kappa_frozen_blocks"] > 100 * pd["kappa_frozen_blocks"]
     assert torque["gap_after"][30] > 0.5 > pd["gap_after"][30]
+    # in the mass coordinates the torque-driven chain's joints are nearly apart
+    for r in (pd, torque):
+        assert r["kappa_mass_blocks"] < 0.1 * r["kappa_exact_blocks"]
+        gaps = [r["mass_gap_after"][k] for k in (1, 2, 3, 30)]
+        assert all(b <= a + 1e-12 for a, b in zip(gaps, gaps[1:])) and gaps[2] < r["gap_after"][3]
+    assert torque["mass_gap_after"][3] < 0.1

@@ -11,6 +11,8 @@ Sections:
 - ``scaling``: on planar chains of N = 4 ... 64 joints (one step problem each, under
   the inner PD), the frozen step, the coupled set-up (the full problem condensed once)
   and one cooperative iteration timed apart from it, with fitted exponents in N.
+- ``convergence`` also runs ``coupling_coordinates="mass"`` (k = 1, 2, 3) where the
+  model declares its input coordinates (not the soft arm).
 - ``conditioning``: why the iterations converge fast on some tasks and not at all on
   others. At each task's start, the coupled problem's Hessian ``P`` against the
   joints' own blocks the iterations use (each joint's frozen Coupled-Torque Hessian,
@@ -39,8 +41,21 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "coupled"
 ITERATIONS = (0, 1, 2, 3)
 
 
+def _mass_coordinates(model) -> bool:
+    """Whether iterated Coupled Torque can run in the model's mass coordinates."""
+    try:
+        slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass")
+    except slmpc.errors.ParameterError:
+        return False
+    return True
+
+
 def _controllers(model, ga: bool = False, **mpc):
     out = {f"CT k={k}": dict(linearization="coupled_torque", coupling_iterations=k, solver="qp") for k in ITERATIONS}
+    if _mass_coordinates(model):
+        for k in ITERATIONS[1:]:
+            out[f"CT mass k={k}"] = dict(linearization="coupled_torque", coupling_iterations=k, solver="qp",
+                                         coupling_coordinates="mass")
     if ga:  # the compiled GA, frozen and iterated (the iterations run the NumPy GA on the coupled model)
         for k in (0, 2):
             out[f"CT-GA k={k}"] = dict(linearization="coupled_torque", coupling_iterations=k, solver="ga_numba",
@@ -188,7 +203,10 @@ def measure_conditioning(quick: bool = False) -> dict:
     frozen metric, ``ln 10 / (-2 ln((kappa - 1) / (kappa + 1)))``), and ``gap_after``:
     the cost gap to the centralized box-QP optimum after k cooperative iterations from
     the frozen plan (:func:`slmpc.solvers.cooperative.cooperate`, the compiled solver's
-    NumPy oracle), as a share of the frozen plan's gap."""
+    NumPy oracle), as a share of the frozen plan's gap. Where the model declares its
+    input coordinates: ``kappa_mass_blocks``, the condition number of ``P`` in them
+    against its own blocks there, and ``mass_gap_after``, the gaps of the iterations of
+    ``coupling_coordinates="mass"``."""
     import scipy.linalg
 
     from slmpc.solvers import QPSolver
@@ -220,19 +238,31 @@ def measure_conditioning(quick: bool = False) -> dict:
 
         best = cost(z_opt)
         gap0 = cost(z0) - best
-        gaps = {}
+        T0 = slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass").coordinates(x0) \
+            if _mass_coordinates(model) else None
+        gaps, mass_gaps = {}, {}
         for k in (1, 2, 3, 30):
             res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks)
             gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
+            if T0 is not None:
+                res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks, coordinates=T0)
+                mass_gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
         own = P[var[:, :, None], var[:, None, :]]
         kappa = {}
         for name, used in (("frozen_blocks", blocks), ("exact_blocks", own)):
             lam = scipy.linalg.eigh(P, _block_metric(var, mask, used, n), eigvals_only=True)
             kappa[name] = float(lam[-1] / lam[0])
+        if T0 is not None:  # P in the mass coordinates, against its own blocks there
+            T = np.kron(np.eye(problem.segments), T0)
+            Pv = T.T @ P @ T
+            lam = scipy.linalg.eigh(Pv, _block_metric(var, mask, Pv[var[:, :, None], var[:, None, :]], n),
+                                    eigvals_only=True)
+            kappa["mass_blocks"] = float(lam[-1] / lam[0])
         lam = np.linalg.eigvalsh(P)
         rate = (kappa["frozen_blocks"] - 1.0) / (kappa["frozen_blocks"] + 1.0)
         out[task] = {"kappa_P": float(lam[-1] / lam[0]), "kappa_frozen_blocks": kappa["frozen_blocks"],
-                     "kappa_exact_blocks": kappa["exact_blocks"],
+                     "kappa_exact_blocks": kappa["exact_blocks"], "kappa_mass_blocks": kappa.get("mass_blocks"),
+                     "mass_gap_after": mass_gaps or None,
                      "iterations_per_decade": float(np.log(10.0) / (-2.0 * np.log(rate))) if rate > 0 else 0.0,
                      "frozen_gap": gap0, "optimum": best, "gap_after": gaps,
                      "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
@@ -279,7 +309,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
-    with Progress(sys.stderr.isatty(), transient=True) as bar, bar.task("coupled torque", 6 * 4):
+    total = sum(len(_controllers(t[0], ga=name.endswith("inner PD"))) for name, t in _tasks(args.quick).items())
+    with Progress(sys.stderr.isatty(), transient=True) as bar, bar.task("coupled torque", total):
         result = run(args.quick, bar)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / ("coupled_quick.json" if args.quick else "coupled.json")
@@ -293,12 +324,16 @@ def main(argv=None) -> dict:
     print_table(console, "Time against N (one step problem, best of repeats)",
                 ("N", "frozen step [ms]", "per iteration [ms]", "iterations' set-up [ms]",
                  "condensed set-up [ms]"), scale)
-    cond = [[task, f"{r['kappa_P']:.3g}", f"{r['kappa_frozen_blocks']:.3g}", f"{r['kappa_exact_blocks']:.3g}",
-             f"{r['iterations_per_decade']:.3g}"] + [f"{r['gap_after'][k]:.2g}" for k in (1, 3, 30)]
-            for task, r in result["conditioning"].items()]
+    cond = []
+    for task, r in result["conditioning"].items():
+        mass = r.get("mass_gap_after")
+        cond.append([task, f"{r['kappa_P']:.3g}", f"{r['kappa_frozen_blocks']:.3g}", f"{r['kappa_exact_blocks']:.3g}",
+                     f"{r['iterations_per_decade']:.3g}"] + [f"{r['gap_after'][k]:.2g}" for k in (1, 3, 30)]
+                    + ([f"{r['kappa_mass_blocks']:.3g}"] + [f"{mass[k]:.2g}" for k in (1, 3)] if mass else ["-"] * 3))
     print_table(console, "Why the iterations hold or not: the coupled Hessian against the joints' blocks (start state)",
                 ("task", "kappa(P)", "kappa, frozen blocks", "kappa, P's blocks", "iterations / decade",
-                 "gap after 1", "after 3", "after 30"), cond, left=(0,))
+                 "gap after 1", "after 3", "after 30", "kappa, mass coordinates", "mass: gap after 1", "after 3"),
+                cond, left=(0,))
     console.print(f"wrote {path}")
     return result
 
