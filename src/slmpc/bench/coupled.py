@@ -9,8 +9,10 @@ Sections:
   Fixed-State and Taylor QP: final error, closed-loop cost and its ratio to Taylor's,
   the median step time.
 - ``scaling``: on planar chains of N = 4 ... 64 joints (one step problem each, under
-  the inner PD), the frozen step, the coupled set-up (the full problem condensed once)
-  and one cooperative iteration timed apart from it, with fitted exponents in N.
+  the inner PD), the frozen step, the coupled set-up (the full problem condensed once),
+  the mass coordinates' set-up (``mass_blocks``: a step response of the coupled model
+  per joint) and one cooperative iteration timed apart from it, with fitted exponents
+  in N.
 - ``convergence`` also runs ``coupling_coordinates="mass"`` (k = 1, 2, 3) where the
   model declares its input coordinates (not the soft arm).
 - ``conditioning``: why the iterations converge fast on some tasks and not at all on
@@ -169,17 +171,24 @@ def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
             return kernels.cooperate_model(*arrays, seg, lo, hi, z0, np.zeros(0), blocks, var, mask, k, _STALL,
                                            1e-9, 1e-10, 200)
 
+        T0 = slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass").coordinates(x)
+
+        def mass():  # the set-up of coupling_coordinates="mass": a step response per joint
+            return kernels.mass_blocks(arrays[0], arrays[1], arrays[6], arrays[7], arrays[8], seg, T0, S)
+
+        mass()
+        mass_setup = min(_timed(mass) for _ in range(repeats))
         runs = {}
         for k in (0, 1, 5):
             iterate(k)
             runs[k] = min((_timed(lambda k=k: iterate(k)), int(iterate(k)[3])) for _ in range(repeats))
         done = max(runs[5][1] - runs[1][1], 1)
         out[n] = {"frozen_ms": 1e3 * frozen, "coupled_setup_ms": 1e3 * runs[0][0],
-                  "condensed_setup_ms": 1e3 * condensed_setup,
+                  "condensed_setup_ms": 1e3 * condensed_setup, "mass_setup_ms": 1e3 * mass_setup,
                   "per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done, "iterations_timed": done}
     logs = np.log(np.asarray(list(out), dtype=float))
     slope = {key: float(np.polyfit(logs, np.log([max(out[n][key], 1e-9) for n in out]), 1)[0])
-             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms")}
+             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms", "mass_setup_ms")}
     return {"sizes": out, "exponents": slope}
 
 
@@ -318,12 +327,12 @@ def main(argv=None) -> dict:
     console = Console()
     print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
     scaling = result["scaling"]
-    keys = ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms")
+    keys = ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms", "mass_setup_ms")
     scale = [[str(n)] + [f"{r[key]:.3f}" for key in keys] for n, r in scaling["sizes"].items()]
     scale.append(["exponent"] + [f"{scaling['exponents'][key]:.2f}" for key in keys])
     print_table(console, "Time against N (one step problem, best of repeats)",
                 ("N", "frozen step [ms]", "per iteration [ms]", "iterations' set-up [ms]",
-                 "condensed set-up [ms]"), scale)
+                 "condensed set-up [ms]", "mass coordinates' set-up [ms]"), scale)
     cond = []
     for task, r in result["conditioning"].items():
         mass = r.get("mass_gap_after")
