@@ -5,10 +5,11 @@ each joint solved apart, its coupling to the others frozen at ``x_start``, ``u_s
 (eq. 4.4), and chapter 7 concludes it is feasible "for even the most complicated
 robots". Each joint's model keeps only its own diagonal of ``D^-1``, so on a strongly
 coupled chain the frozen coupling is wrong within a fraction of the horizon. This
-section closes the loop on two arms where that shows, the 7-joint chain under the inner
-PD and the King-Louie-like soft arm, with the thesis's frozen coupling (``k = 0``) and
-with ``k`` cooperative iterations (:mod:`slmpc.solvers.cooperative`), the exact QP
-throughout, against Taylor-QP.
+section closes the loop on three arms where that shows, the 7-joint chain under the
+inner PD and at torque level and the King-Louie-like soft arm, with the thesis's frozen
+coupling (``k = 0``), with ``k`` cooperative iterations (:mod:`slmpc.solvers.cooperative`)
+and, where the arm has them, with one iteration a step in the mass coordinates
+(``coupling_coordinates="mass"``), the exact QP throughout, against Taylor-QP.
 
 Layers: :func:`measure_coupling` (runs), :func:`plot_coupling` (figure),
 :func:`prose_coupling` (Markdown and verdict), :func:`section_coupling` (the section).
@@ -38,11 +39,30 @@ def _tasks(quick: bool):
         "7-joint chain, inner PD": (chain, np.full(n, -0.3), np.full(n, 0.2),
                                     dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01),
                                     1.5 if quick else 3.0),
+        # open-loop unstable at torque level: the LQR terminal weight makes the short horizon hold
+        "7-joint chain, torque": (arm, np.full(n, -0.3), np.full(n, 0.2),
+                                  dict(dt=0.01, horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01,
+                                       u_min=-150.0, u_max=150.0, terminal="lqr"), 1.5 if quick else 3.0),
         "soft arm": (soft, np.zeros(k), np.array([0.4, -0.3, 0.3, 0.2]),
                      dict(dt=0.02, horizon=25, segments=5,
                           Q=np.concatenate([np.full(k, 100.0), np.full(k, 1.0), np.zeros(2 * k)]),
                           R=np.full(2 * k, 1e-10)), 2.0 if quick else 6.0),
     }
+
+
+#: the iterated form in mass coordinates (one iteration a step), where the model has them
+MASS = "CT mass k=1"
+
+
+def _has_mass_coordinates(model) -> bool:
+    from ..errors import ParameterError
+    from ..problem import OCP
+
+    try:
+        OCP.create(model, coupling_iterations=1, coupling_coordinates="mass")
+    except ParameterError:
+        return False
+    return True
 
 
 def measure_coupling(quick: bool = False, progress=None) -> dict:
@@ -53,12 +73,15 @@ def measure_coupling(quick: bool = False, progress=None) -> dict:
     progress = progress or NO_PROGRESS
     tasks = _tasks(quick)
     out = {}
-    with progress.task("Coupled Torque: frozen vs iterated", len(tasks) * (len(ITERATIONS) + 1)):
+    with progress.task("Coupled Torque: frozen vs iterated", len(tasks) * (len(ITERATIONS) + 2)):
         for name, (model, q0, qg, opts, duration) in tasks.items():
             x0, goal = model.goal_state(q0), model.goal_state(qg)
             runs = {}
             controllers = {f"CT k={k}": dict(linearization="coupled_torque", coupling_iterations=k)
                            for k in ITERATIONS}
+            if _has_mass_coordinates(model):
+                controllers[MASS] = dict(linearization="coupled_torque", coupling_iterations=1,
+                                         coupling_coordinates="mass")
             controllers["Taylor-QP"] = dict(linearization="taylor")
             for label, lin in controllers.items():
                 res = simulate(model, MPC(model, solver="qp", **lin, **opts), x0, goal, duration)
@@ -95,15 +118,23 @@ def prose_coupling(data: dict, path) -> tuple[str, str, str]:
                          r["cost_vs_taylor"]])
     table = md_table(["arm", "controller", "final error [rad]", "reached", "cost / Taylor-QP's"], rows)
     frozen_fails = [n for n, runs in data.items() if runs["CT k=0"]["final_error"] >= REACHED]
-    iterated_holds = [n for n in frozen_fails
-                      if any(data[n][f"CT k={k}"]["final_error"] < REACHED for k in ITERATIONS[1:])]
+
+    def reached(name, label):
+        return label in data[name] and data[name][label]["final_error"] < REACHED
+
+    own = [n for n in frozen_fails if any(reached(n, f"CT k={k}") for k in ITERATIONS[1:])]
+    mass = [n for n in frozen_fails if reached(n, MASS) and n not in own]
+    iterated_holds = [n for n in frozen_fails if n in own or n in mass]
     body = f"""Coupled Torque (eq. 4.4) solves each joint apart with its coupling to the others frozen at
 `x_start`, `u_start`; chapter 7 concludes it makes the method feasible "for even the most
 complicated robots". Each joint's model keeps only its own diagonal of `D^-1`, so on a
 strongly coupled chain the frozen coupling is wrong within a fraction of the horizon. The
 closed loops below use the exact QP throughout: the thesis's frozen coupling (`k = 0`),
 `k` cooperative iterations (each joint's best response to the whole coupled cost, solved
-apart, then the best convex step: `coupling_iterations=k`), and Taylor-QP as reference.
+apart, then the best convex step: `coupling_iterations=k`), the same with one iteration a
+step in the mass coordinates where the arm has them (`coupling_coordinates="mass"`: the
+joints stepped in the torques whose mass matrix is the identity), and Taylor-QP as
+reference.
 
 {table}
 
@@ -111,8 +142,11 @@ apart, then the best convex step: `coupling_iterations=k`), and Taylor-QP as ref
 """
     if frozen_fails and iterated_holds == frozen_fails:
         verdict = "partly"
+        forms = [f"in the model's inputs (k <= {ITERATIONS[-1]}) on {', '.join(own)}"] if own else []
+        if mass:
+            forms.append(f"only in mass coordinates (k = 1) on {', '.join(mass)}")
         reason = (f"frozen Coupled Torque loses the goal on {', '.join(frozen_fails)}; iterated Coupled Torque "
-                  f"(k <= {ITERATIONS[-1]}) reaches it on every one, so the scaling claim holds for the iterated form")
+                  f"reaches it on every one ({'; '.join(forms)}), so the scaling claim holds for the iterated form")
     elif not frozen_fails:
         verdict, reason = "reproduced", "frozen Coupled Torque reaches the goal on every arm checked"
     else:
