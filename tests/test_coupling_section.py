@@ -11,11 +11,11 @@ def _runs(frozen, iterated):
 
 def test_verdicts(tmp_path):
     body, verdict, reason = prose_coupling({"arm": _runs(0.5, 0.01)}, tmp_path / "f.png")
-    assert verdict == "partly" and "loses the goal on arm" in reason and "| arm | CT k=0 |" in body
+    assert verdict == "partly" and 'loses the goal on "arm"' in reason and "| arm | CT k=0 |" in body
     assert prose_coupling({"arm": _runs(0.01, 0.01)}, tmp_path / "f.png")[1] == "reproduced"
     assert prose_coupling({"arm": _runs(0.5, 0.4)}, tmp_path / "f.png")[1] == "not"
     # an arm reached only in mass coordinates is named as such; without them, it is not reached
     torque = {**_runs(0.5, 0.4), "CT mass k=1": {"final_error": 0.006, "cost_vs_taylor": 1.01}}
     body, verdict, reason = prose_coupling({"arm": _runs(0.5, 0.01), "torque": torque}, tmp_path / "f.png")
-    assert verdict == "partly" and "only in mass coordinates (k = 1) on torque" in reason
-    assert "in the model's inputs (k <= 3) on arm" in reason and "| torque | CT mass k=1 |" in body
+    assert verdict == "partly" and 'only in mass coordinates (k = 1) on "torque"' in reason
+    assert 'in the model\'s inputs (k <= 3) on "arm"' in reason and 'loses the goal on "arm" and "torque"' in reason and "| torque | CT mass k=1 |" in body

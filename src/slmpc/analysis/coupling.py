@@ -142,16 +142,22 @@ reference.
 """
     if frozen_fails and iterated_holds == frozen_fails:
         verdict = "partly"
-        forms = [f"in the model's inputs (k <= {ITERATIONS[-1]}) on {', '.join(own)}"] if own else []
+        forms = [f"in the model's inputs (k <= {ITERATIONS[-1]}) on {_names(own)}"] if own else []
         if mass:
-            forms.append(f"only in mass coordinates (k = 1) on {', '.join(mass)}")
-        reason = (f"frozen Coupled Torque loses the goal on {', '.join(frozen_fails)}; iterated Coupled Torque "
+            forms.append(f"only in mass coordinates (k = 1) on {_names(mass)}")
+        reason = (f"frozen Coupled Torque loses the goal on {_names(frozen_fails)}; iterated Coupled Torque "
                   f"reaches it on every one ({'; '.join(forms)}), so the scaling claim holds for the iterated form")
     elif not frozen_fails:
         verdict, reason = "reproduced", "frozen Coupled Torque reaches the goal on every arm checked"
     else:
-        verdict, reason = "not", f"neither frozen nor iterated Coupled Torque reaches on {', '.join(frozen_fails)}"
+        verdict, reason = "not", f"neither frozen nor iterated Coupled Torque reaches on {_names(frozen_fails)}"
     return body, verdict, reason
+
+
+def _names(arms) -> str:
+    """Arm names quoted (they hold commas), the last joined by "and"."""
+    quoted = [f'"{a}"' for a in arms]
+    return quoted[0] if len(quoted) == 1 else f"{', '.join(quoted[:-1])} and {quoted[-1]}"
 
 
 def section_coupling(out_dir, quick: bool = False, progress=None) -> Section:
