@@ -146,7 +146,9 @@ reference.
         if mass:
             forms.append(f"only in mass coordinates (k = 1) on {_names(mass)}")
         reason = (f"frozen Coupled Torque loses the goal on {_names(frozen_fails)}; iterated Coupled Torque "
-                  f"reaches it on every one ({'; '.join(forms)}), so the scaling claim holds for the iterated form")
+                  f"reaches it on every one ({'; '.join(forms)}), the joints still solved apart; but the "
+                  "iterations cost more than linear in N (benchmarks/bench_coupled.py), so the scaling claim holds "
+                  "only in part")
     elif not frozen_fails:
         verdict, reason = "reproduced", "frozen Coupled Torque reaches the goal on every arm checked"
     else:
