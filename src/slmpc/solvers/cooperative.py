@@ -116,7 +116,7 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
         block of the Hessian in ``v`` (``z = (I_S kron T0) v``), along an exact line
         search cut where the plan meets a bound; where the cut binds, the box best
         responses' step too (not without ``blocks``), and the lower of the two
-        (:func:`slmpc.solvers._qp_kernels.cooperate_model` compiled).
+        (``_qp_kernels.cooperate_model`` compiled).
     """
     z = np.clip(np.asarray(z0, dtype=float), lo, hi)
     J, m = var.shape
