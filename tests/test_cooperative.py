@@ -419,3 +419,25 @@ def test_coupling_coordinates_are_checked():
     D = slmpc.robots.two_link().mass_matrix(x[:2])
     np.testing.assert_allclose((5.0 * T) @ (5.0 * T).T, D, rtol=1e-12)
     assert np.allclose(T, np.tril(T))
+
+
+def test_mass_coordinates_that_fail_at_a_state_leave_that_step_in_the_models_inputs():
+    """Where the model's coordinates cannot be made (a mass matrix not positive definite
+    there, here forced), the step iterates in the model's own inputs: solved, finite,
+    and recorded as such."""
+    n = 3
+    arm = slmpc.robots.planar_chain(n)
+    ctrl = slmpc.MPC(arm, linearization="coupled_torque", solver="qp", dt=0.01, horizon=20, segments=4,
+                     coupling_iterations=1, coupling_coordinates="mass", u_min=-50.0, u_max=50.0)
+    x0, goal = arm.goal_state(np.full(n, -0.2)), arm.goal_state(np.full(n, 0.2))
+    ctrl.step(x0, goal)
+    assert ctrl.last_result.info["coupling"]["coordinates"] == "mass"
+
+    def broken(x):
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+
+    arm.input_coordinates = broken
+    assert ctrl.ocp.coordinates(x0) is None
+    u = ctrl.step(x0, goal)
+    assert ctrl.records[-1].status == "solved" and np.all(np.isfinite(u))
+    assert ctrl.last_result.info["coupling"]["coordinates"] == "input"
