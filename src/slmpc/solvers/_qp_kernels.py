@@ -1494,6 +1494,7 @@ def mass_blocks(A, B, Q, R, Q_f, seg, T0, S):
     G = np.empty((1 if equal else S, H + 1, ns))
     W = np.empty((1 if equal else S, H + 1, ns))  # Q g (zero at k = 0 and k = H)
     term = np.empty((S, ns))  # Q_f g_s(H)
+    gH = np.empty((S, ns))  # g_s(H)
     bw = np.empty(ns)
     M = np.zeros((nu, S, S))
     L = np.zeros((nu, S, S))
@@ -1526,22 +1527,26 @@ def mass_blocks(A, B, Q, R, Q_f, seg, T0, S):
                             for b in range(ns):
                                 acc += Q[a, b] * G[s, k, b]
                     W[s, k, a] = acc
-        for s in range(S):  # the terminal state's share: Q_f g_s(H)
+        for s in range(S):  # the terminal state's share: g_s(H) and Q_f g_s(H)
             i1, i2 = H - t0[s], H - t1[s]
+            for a in range(ns):
+                gH[s, a] = (step[i1, a] if i1 > 0 else 0.0) - (step[i2, a] if i2 > 0 else 0.0)
             for a in range(ns):
                 acc = 0.0
                 for b in range(ns):
-                    gb = (step[i1, b] if i1 > 0 else 0.0) - (step[i2, b] if i2 > 0 else 0.0)
-                    acc += Q_f[a, b] * gb
+                    acc += Q_f[a, b] * gH[s, b]
                 term[s, a] = acc
         if equal:
+            G0, W0 = G[0], W[0]
             for tau in range(S):
                 shift = tau * ell
                 running = 0.0
                 # entry (s, s + tau) = sum over k' in (shift, H - 1 - s l] of g_0(k') . Q g_0(k' - shift)
                 for kk in range(shift + 1, H):
+                    acc = 0.0
                     for a in range(ns):
-                        running += G[0, kk, a] * W[0, kk - shift, a]
+                        acc += G0[kk, a] * W0[kk - shift, a]
+                    running += acc
                     rest = H - 1 - kk  # = s l for the entries this prefix ends
                     if rest % ell == 0:
                         s0 = rest // ell
@@ -1562,12 +1567,10 @@ def mass_blocks(A, B, Q, R, Q_f, seg, T0, S):
             for b in range(nu):
                 bR += T0[a, j] * R[a, b] * T0[b, j]
         for s in range(S):
-            i1, i2 = H - t0[s], H - t1[s]
             for t in range(s, S):
                 acc = 0.0
                 for a in range(ns):
-                    gb = (step[i1, a] if i1 > 0 else 0.0) - (step[i2, a] if i2 > 0 else 0.0)
-                    acc += gb * term[t, a]
+                    acc += gH[s, a] * term[t, a]
                 M[j, s, t] += 2.0 * acc
                 if t != s:
                     M[j, t, s] += 2.0 * acc
