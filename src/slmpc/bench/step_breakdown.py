@@ -36,11 +36,13 @@ WARMUP = 20
 LINEARIZATIONS = ("coupled_torque", "fixed_state", "taylor")
 #: the controllers measured: name -> (linearization, extra MPC options); the plain names
 #: are the linearizations, ``iterated_ct_k3`` is Coupled Torque with three cooperative
-#: iterations, a ``+split`` suffix runs the real-time-iteration split (``MPC.prepare``
+#: iterations (``iterated_ct_k1`` one, ``mass_ct_k1`` one in mass coordinates), a ``+split`` suffix runs the real-time-iteration split (``MPC.prepare``
 #: after each command, ``MPC.feedback`` at the next measurement: its time is the
 #: step's latency)
 VARIANTS = {"coupled_torque": ("coupled_torque", {}), "fixed_state": ("fixed_state", {}),
-            "taylor": ("taylor", {}), "iterated_ct_k3": ("coupled_torque", {"coupling_iterations": 3})}
+            "taylor": ("taylor", {}), "iterated_ct_k3": ("coupled_torque", {"coupling_iterations": 3}),
+            "iterated_ct_k1": ("coupled_torque", {"coupling_iterations": 1}),
+            "mass_ct_k1": ("coupled_torque", {"coupling_iterations": 1, "coupling_coordinates": "mass"})}
 DEFAULT_OUTPUT = Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "step.json"
 
 
