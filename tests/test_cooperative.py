@@ -419,6 +419,13 @@ def test_coupling_coordinates_are_checked():
     D = slmpc.robots.two_link().mass_matrix(x[:2])
     np.testing.assert_allclose((5.0 * T) @ (5.0 * T).T, D, rtol=1e-12)
     assert np.allclose(T, np.tril(T))
+    # the chains' compiled factor against NumPy's Cholesky of the NumPy mass matrix
+    chain = slmpc.robots.planar_chain(5, m=[1.0, 0.8, 0.6, 0.5, 0.3], l=0.3, lc=0.15, inertia=0.01)
+    rng = np.random.default_rng(2)
+    for _ in range(4):
+        q = rng.uniform(-2.0, 2.0, 5)
+        L = chain.input_coordinates(np.r_[q, np.zeros(5)])
+        np.testing.assert_allclose(L, np.linalg.cholesky(chain.mass_matrix(q)), rtol=1e-12, atol=1e-14)
 
 
 def test_mass_coordinates_that_fail_at_a_state_leave_that_step_in_the_models_inputs():

@@ -63,6 +63,36 @@ def _chain_matrices(M, mu, inertia, friction, gravity, q, qd):
 
 
 @njit(cache=True)
+def chain_mass_factor(M, inertia, q):
+    """``(L, ok)``: the lower Cholesky factor of the chain's ``D(q) = L L'`` (its input
+    coordinates: :meth:`~slmpc.models.base.Model.input_coordinates`), ``D`` as
+    :func:`_chain_matrices` makes it; ``ok`` False where a pivot is not positive or not
+    finite (``L`` then incomplete)."""
+    n = q.shape[0]
+    th = np.cumsum(q)
+    Dth = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            Dth[a, b] = M[a, b] * np.cos(th[a] - th[b])
+        Dth[a, a] += inertia[a]
+    D = np.empty((n, n))
+    _suffix_sums(Dth, D)
+    L = np.zeros((n, n))
+    for a in range(n):
+        for b in range(a + 1):
+            acc = D[a, b]
+            for p in range(b):
+                acc -= L[a, p] * L[b, p]
+            if a == b:
+                if not (acc > 0.0 and acc < np.inf):
+                    return L, False
+                L[a, a] = np.sqrt(acc)
+            else:
+                L[a, b] = acc / L[b, b]
+    return L, True
+
+
+@njit(cache=True)
 def _chain_terms(M, mu, inertia, friction, gravity, q, qd):
     """``(D^-1, D^-1 (C + F_v), D^-1 g)`` at ``x = [q, q']`` by LAPACK's inverse and
     BLAS's products."""

@@ -245,6 +245,21 @@ class PlanarChain(RigidArm):
         return chain_factorized(self._M, self._mu, self.inertia, self.friction, self.g,
                                 np.ascontiguousarray(x[:n]), np.ascontiguousarray(x[n:]))
 
+    def input_coordinates(self, x) -> np.ndarray:
+        """The lower Cholesky factor of ``D(q)`` in one compiled call
+        (``slmpc.models._chain_kernels.chain_mass_factor``) for the chains of
+        :meth:`factorized`; others, and a state where it fails, take
+        :meth:`RigidArm.input_coordinates`."""
+        x = np.asarray(x, dtype=float)
+        n = self.n
+        if type(self) in _CHAIN_KERNEL_TYPES and math.isfinite(x[:n].sum()):
+            from ._chain_kernels import chain_mass_factor
+
+            L, ok = chain_mass_factor(self._M, self.inertia, np.ascontiguousarray(x[:n]))
+            if ok:
+                return L
+        return super().input_coordinates(x)
+
     def pd_factorized(self, x, kp, kd, compensate: bool):
         """The factorization under the joint PD of :class:`~slmpc.models.InnerPD`,
         ``tau = K_p (u - q) - K_d q' + g_hat(q)`` with ``g_hat`` this chain's gravity

@@ -705,10 +705,12 @@ class OCP:
             return None
         nu = self.model.nu
         try:
-            T = np.ascontiguousarray(self.model.input_coordinates(x), dtype=float)
+            T = self.model.input_coordinates(x)
+            if not _float_array(T, (nu, nu)):
+                T = np.ascontiguousarray(T, dtype=float)
         except (np.linalg.LinAlgError, ValueError, TypeError):
             return None
-        if T.shape != (nu, nu) or not math.isfinite(T.sum()) or not np.all(np.abs(np.diag(T)) > 0.0):
+        if T.shape != (nu, nu) or not math.isfinite(T.sum()) or not (T.diagonal() != 0.0).all():
             return None
         return T
 
