@@ -78,6 +78,14 @@ def chain_mass_factor(M, inertia, q):
     D = np.empty((n, n))
     _suffix_sums(Dth, D)
     L = np.zeros((n, n))
+    return L, _cholesky_lower(D, L)
+
+
+@njit(cache=True)
+def _cholesky_lower(D, L):
+    """The lower Cholesky factor of the symmetric ``D`` into ``L`` (zero above), in plain
+    loops; False (``L`` incomplete) where a pivot is not positive or not finite."""
+    n = D.shape[0]
     for a in range(n):
         for b in range(a + 1):
             acc = D[a, b]
@@ -85,11 +93,11 @@ def chain_mass_factor(M, inertia, q):
                 acc -= L[a, p] * L[b, p]
             if a == b:
                 if not (acc > 0.0 and acc < np.inf):
-                    return L, False
+                    return False
                 L[a, a] = np.sqrt(acc)
             else:
                 L[a, b] = acc / L[b, b]
-    return L, True
+    return True
 
 
 @njit(cache=True)
@@ -110,17 +118,8 @@ def _cholesky_solve_columns(D, X):
     a pivot is not positive or not finite."""
     n, k = X.shape
     L = np.zeros((n, n))
-    for a in range(n):
-        for b in range(a + 1):
-            acc = D[a, b]
-            for p in range(b):
-                acc -= L[a, p] * L[b, p]
-            if a == b:
-                if not (acc > 0.0 and acc < np.inf):
-                    return False
-                L[a, a] = np.sqrt(acc)
-            else:
-                L[a, b] = acc / L[b, b]
+    if not _cholesky_lower(D, L):
+        return False
     for col in range(k):  # L Y = R, then L' X = Y, column by column
         for a in range(n):
             acc = X[a, col]
