@@ -161,6 +161,26 @@ def to_jsonable(value, nonfinite: str = "string"):
     return value
 
 
+def write_results(path, result: dict, sections=None) -> Path:
+    """Write a benchmark's ``result`` as JSON at ``path``.
+
+    ``sections`` (names of ``result``'s entries): only those were run, so where ``path``
+    already holds results they replace theirs there and the others are kept; the file's
+    ``section_machines`` maps each replaced section to the machine it ran on
+    (``result["machine"]``). Default: ``result`` replaces the file.
+    """
+    import json
+
+    path = Path(path)
+    if sections and path.exists():
+        kept = json.loads(path.read_text())
+        kept.update({k: result[k] for k in sections})
+        kept.setdefault("section_machines", {}).update({k: result["machine"] for k in sections})
+        result = kept
+    path.write_text(json.dumps(to_jsonable(result), indent=1))
+    return path
+
+
 # ----------------------------------------------------------------------------------------
 class Progress:
     """A progress display for long runs: a Rich bar per task, or nothing.

@@ -31,7 +31,6 @@ only those sections and replaces theirs in the results JSON, keeping the others.
 from __future__ import annotations
 
 import copy
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -554,7 +553,7 @@ def main(argv=None) -> dict:
 
     from rich.console import Console
 
-    from slmpc.reporting import Progress, print_table, to_jsonable
+    from slmpc.reporting import Progress, print_table, write_results
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
@@ -570,13 +569,7 @@ def main(argv=None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     name = "offset_free_quick.json" if args.quick else "offset_free.json"
     path = args.out / name
-    if args.section and path.exists():
-        # some sections only: they replace theirs in the results, each with the machine it ran on
-        kept = json.loads(path.read_text())
-        kept.update({k: {**result[k], "machine": result["machine"]} for k in sections})
-        path.write_text(json.dumps(to_jsonable(kept), indent=1))
-    else:
-        path.write_text(json.dumps(to_jsonable(result), indent=1))
+    write_results(path, result, args.section and sections)
     figures = plot(result, args.out)
     console = Console()
     print_table(console, "Offset-free MPC", ("section", "variant", "result"), rows(result), left=(0, 1, 2))
