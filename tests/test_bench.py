@@ -112,3 +112,20 @@ def test_coupled_conditioning_explains_where_the_iterations_hold():
         gaps = [r["mass_gap_after"][k] for k in (1, 2, 3, 30)]
         assert all(b <= a + 1e-12 for a, b in zip(gaps, gaps[1:])) and gaps[2] < r["gap_after"][3]
     assert torque["mass_gap_after"][3] < 0.1
+    # the plain Jacobi iteration (each joint its own cost) diverges on the torque-driven
+    # chain and raises the coupled cost there, where the cooperative one never does
+    assert torque["jacobi"]["spectral_radius"] > 1.0 and torque["jacobi_gap_after"][30] > 1.0
+    assert pd["jacobi"]["spectral_radius"] < 1.0 <= torque["jacobi"]["spectral_radius"]
+
+
+def test_write_results_replaces_only_the_sections_run(tmp_path):
+    from slmpc.reporting import write_results
+
+    path = tmp_path / "r.json"
+    write_results(path, {"machine": {"cpu": "a"}, "one": {"x": 1}, "two": {"y": 2}})
+    write_results(path, {"machine": {"cpu": "b"}, "two": {"y": 3}}, sections=("two",))
+    data = json.loads(path.read_text())
+    assert data["one"] == {"x": 1} and data["two"] == {"y": 3}
+    assert data["machine"] == {"cpu": "a"} and data["section_machines"] == {"two": {"cpu": "b"}}
+    write_results(path, {"machine": {"cpu": "c"}, "two": {"y": 4}})  # no sections: the whole file
+    assert json.loads(path.read_text()) == {"machine": {"cpu": "c"}, "two": {"y": 4}}

@@ -11,8 +11,9 @@ Sections:
 - ``scaling``: on planar chains of N = 4 ... 64 joints (one step problem each, under
   the inner PD), the frozen step, the coupled set-up (the full problem condensed once),
   the mass coordinates' set-up (``mass_blocks``: a step response of the coupled model
-  per joint) and one cooperative iteration timed apart from it, with fitted exponents
-  in N.
+  per joint) and one cooperative iteration timed apart from it, in the model's inputs
+  and in the mass coordinates, with fitted exponents in N and each iteration fitted as
+  ``a N + b N^2`` (the quadratic term is the dense coupled model's passes).
 - ``convergence`` also runs ``coupling_coordinates="mass"`` (k = 1, 2, 3) where the
   model declares its input coordinates (not the soft arm).
 - ``conditioning``: why the iterations converge fast on some tasks and not at all on
@@ -23,13 +24,17 @@ Sections:
   block (unconstrained, block Jacobi with exact line search cuts the cost gap by at
   worst ``((kappa - 1) / (kappa + 1))^2`` an iteration), and the cost gap to the
   centralized optimum left after 1, 2, 3 and 30 cooperative iterations from the
-  frozen plan.
+  frozen plan. Beside them, the plain Jacobi iteration along the prediction
+  (:mod:`slmpc.analysis.jacobi`: each joint re-plans its own cost): its rate and the
+  gaps it leaves, which may grow.
+
+``--section NAME`` (repeatable) runs only those sections; they replace theirs in the
+results JSON (``slmpc.reporting.write_results``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -176,20 +181,48 @@ def measure_scaling(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
         def mass():  # the set-up of coupling_coordinates="mass": a step response per joint
             return kernels.mass_blocks(arrays[0], arrays[1], arrays[6], arrays[7], arrays[8], seg, T0, S)
 
+        def iterate_mass(k):  # coupling_coordinates="mass": the set-up is in every call, the difference drops it
+            return kernels.cooperate_model(*arrays, seg, lo, hi, z0, np.zeros(0), blocks, var, mask, k, _STALL,
+                                           1e-9, 1e-10, 200, T0)
+
         mass()
         mass_setup = min(_timed(mass) for _ in range(repeats))
-        runs = {}
-        for k in (0, 1, 5):
-            iterate(k)
-            runs[k] = min((_timed(lambda k=k: iterate(k)), int(iterate(k)[3])) for _ in range(repeats))
-        done = max(runs[5][1] - runs[1][1], 1)
-        out[n] = {"frozen_ms": 1e3 * frozen, "coupled_setup_ms": 1e3 * runs[0][0],
-                  "condensed_setup_ms": 1e3 * condensed_setup, "mass_setup_ms": 1e3 * mass_setup,
-                  "per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done, "iterations_timed": done}
-    logs = np.log(np.asarray(list(out), dtype=float))
-    slope = {key: float(np.polyfit(logs, np.log([max(out[n][key], 1e-9) for n in out]), 1)[0])
-             for key in ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms", "mass_setup_ms")}
-    return {"sizes": out, "exponents": slope}
+        out[n] = {"frozen_ms": 1e3 * frozen, "condensed_setup_ms": 1e3 * condensed_setup,
+                  "mass_setup_ms": 1e3 * mass_setup}
+        for key, fn in (("", iterate), ("mass_", iterate_mass)):
+            runs = {}
+            for k in (0, 1, 5):
+                fn(k)
+                runs[k] = min((_timed(lambda k=k: fn(k)), int(fn(k)[3])) for _ in range(repeats))
+            done = max(runs[5][1] - runs[1][1], 1)
+            out[n].update({f"{key}per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done,
+                           f"{key}iterations_timed": done})
+            if not key:
+                out[n]["coupled_setup_ms"] = 1e3 * runs[0][0]
+    sizes = np.asarray(list(out), dtype=float)
+    slope = {key: float(np.polyfit(np.log(sizes), np.log([max(out[n][key], 1e-9) for n in out]), 1)[0])
+             for key in TIMES}
+    return {"sizes": out, "exponents": slope,
+            "per_iteration_fit": {key: _linear_quadratic(sizes, [out[n][key] for n in out])
+                                  for key in ("per_iteration_ms", "mass_per_iteration_ms")}}
+
+
+#: the timed quantities of the scaling section
+TIMES = ("frozen_ms", "per_iteration_ms", "mass_per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms",
+         "mass_setup_ms")
+
+
+def _linear_quadratic(sizes: np.ndarray, times) -> dict:
+    """``t(N) = a N + b N^2`` fitted to ``times`` by non-negative least squares (relative
+    errors: each size weighs alike), and the quadratic term's share of ``t`` at each size:
+    how much of an iteration is the coupled model's pass (``O(H nx^2)``, ``nx = 2 N``)."""
+    import scipy.optimize
+
+    t = np.asarray(times, dtype=float)
+    basis = np.stack([sizes, sizes ** 2], axis=1) / t[:, None]
+    (a, b), _ = scipy.optimize.nnls(basis, np.ones_like(t))
+    return {"a_ms_per_joint": float(a), "b_ms_per_joint_squared": float(b),
+            "quadratic_share": {int(N): float(b * N * N / (a * N + b * N * N)) if a + b > 0 else 0.0 for N in sizes}}
 
 
 def _block_metric(var, mask, blocks, n: int) -> np.ndarray:
@@ -218,6 +251,7 @@ def measure_conditioning(quick: bool = False) -> dict:
     ``coupling_coordinates="mass"``."""
     import scipy.linalg
 
+    from slmpc.analysis.jacobi import jacobi, jacobi_rate
     from slmpc.solvers import QPSolver
     from slmpc.solvers.cooperative import block_variables, cooperate, full_plan
     from slmpc.solvers.qp import _kernels, condense
@@ -249,8 +283,9 @@ def measure_conditioning(quick: bool = False) -> dict:
         gap0 = cost(z0) - best
         T0 = slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass").coordinates(x0) \
             if _mass_coordinates(model) else None
-        gaps, mass_gaps = {}, {}
+        gaps, mass_gaps, jacobi_gaps = {}, {}, {}
         for k in (1, 2, 3, 30):
+            jacobi_gaps[k] = (jacobi(problem, z0, k, box).costs[-1] - best) / gap0 if gap0 > 0 else 0.0
             res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks)
             gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
             if T0 is not None:
@@ -274,6 +309,7 @@ def measure_conditioning(quick: bool = False) -> dict:
                      "mass_gap_after": mass_gaps or None,
                      "iterations_per_decade": float(np.log(10.0) / (-2.0 * np.log(rate))) if rate > 0 else 0.0,
                      "frozen_gap": gap0, "optimum": best, "gap_after": gaps,
+                     "jacobi": jacobi_rate(problem), "jacobi_gap_after": jacobi_gaps,
                      "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
     return out
 
@@ -284,13 +320,21 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def run(quick: bool = False, progress=None) -> dict:
-    """Both sections; ``{"convergence": ..., "scaling": ...}`` with the machine."""
+SECTIONS = ("convergence", "scaling", "conditioning")
+
+
+def run(quick: bool = False, progress=None, sections=SECTIONS) -> dict:
+    """The ``sections`` asked for; ``{"convergence": ..., "scaling": ..., "conditioning": ...}``
+    with the machine."""
     from slmpc.reporting import machine_info
 
-    return {"quick": quick, "machine": machine_info(), "convergence": measure_convergence(quick, progress),
-            "scaling": measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
-            "conditioning": measure_conditioning(quick)}
+    measure = {"convergence": lambda: measure_convergence(quick, progress),
+               "scaling": lambda: measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
+               "conditioning": lambda: measure_conditioning(quick)}
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"sections has {unknown}, expected some of {list(SECTIONS)}")
+    return {"quick": quick, "machine": machine_info(), **{name: measure[name]() for name in sections}}
 
 
 def rows(result: dict) -> list[list[str]]:
@@ -312,29 +356,52 @@ def main(argv=None) -> dict:
 
     from rich.console import Console
 
-    from slmpc.reporting import Progress, print_table, to_jsonable
+    from slmpc.reporting import Progress, print_table, write_results
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--section", action="append", choices=SECTIONS,
+                        help="only these (repeatable); they replace theirs in the results JSON")
     args = parser.parse_args(argv)
-    total = sum(len(_controllers(t[0], ga=name.endswith("inner PD"))) for name, t in _tasks(args.quick).items())
+    sections = tuple(args.section or SECTIONS)
+    total = sum(len(_controllers(t[0], ga=name.endswith("inner PD"))) for name, t in _tasks(args.quick).items()) \
+        if "convergence" in sections else 0
     with Progress(sys.stderr.isatty(), transient=True) as bar, bar.task("coupled torque", total):
-        result = run(args.quick, bar)
+        result = run(args.quick, bar, sections)
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / ("coupled_quick.json" if args.quick else "coupled.json")
-    path.write_text(json.dumps(to_jsonable(result), indent=1))
+    path = write_results(args.out / ("coupled_quick.json" if args.quick else "coupled.json"), result,
+                         args.section and sections)
     console = Console()
-    print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
-    scaling = result["scaling"]
-    keys = ("frozen_ms", "per_iteration_ms", "coupled_setup_ms", "condensed_setup_ms", "mass_setup_ms")
-    scale = [[str(n)] + [f"{r[key]:.3f}" for key in keys] for n, r in scaling["sizes"].items()]
-    scale.append(["exponent"] + [f"{scaling['exponents'][key]:.2f}" for key in keys])
+    if "convergence" in result:
+        print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
+    if "scaling" in result:
+        _print_scaling(console, result["scaling"])
+    if "conditioning" in result:
+        _print_conditioning(console, result["conditioning"])
+    console.print(f"wrote {path}")
+    return result
+
+
+def _print_scaling(console, scaling: dict) -> None:
+    from slmpc.reporting import print_table
+
+    fit = scaling["per_iteration_fit"]
+    scale = [[str(n)] + [f"{r[key]:.3f}" for key in TIMES]
+             + [f"{fit[key]['quadratic_share'][int(n)]:.2f}" for key in ("per_iteration_ms", "mass_per_iteration_ms")]
+             for n, r in scaling["sizes"].items()]
+    scale.append(["exponent"] + [f"{scaling['exponents'][key]:.2f}" for key in TIMES] + ["", ""])
     print_table(console, "Time against N (one step problem, best of repeats)",
-                ("N", "frozen step [ms]", "per iteration [ms]", "iterations' set-up [ms]",
-                 "condensed set-up [ms]", "mass coordinates' set-up [ms]"), scale)
+                ("N", "frozen step [ms]", "per iteration [ms]", "mass: per iteration [ms]", "iterations' set-up [ms]",
+                 "condensed set-up [ms]", "mass coordinates' set-up [ms]", "N^2 share of an iteration",
+                 "mass: N^2 share"), scale)
+
+
+def _print_conditioning(console, conditioning: dict) -> None:
+    from slmpc.reporting import print_table
+
     cond = []
-    for task, r in result["conditioning"].items():
+    for task, r in conditioning.items():
         mass = r.get("mass_gap_after")
         cond.append([task, f"{r['kappa_P']:.3g}", f"{r['kappa_frozen_blocks']:.3g}", f"{r['kappa_exact_blocks']:.3g}",
                      f"{r['iterations_per_decade']:.3g}"] + [f"{r['gap_after'][k]:.2g}" for k in (1, 3, 30)]
@@ -343,8 +410,12 @@ def main(argv=None) -> dict:
                 ("task", "kappa(P)", "kappa, frozen blocks", "kappa, P's blocks", "iterations / decade",
                  "gap after 1", "after 3", "after 30", "kappa, mass coordinates", "mass: gap after 1", "after 3"),
                 cond, left=(0,))
-    console.print(f"wrote {path}")
-    return result
+    jac = [[task, f"{r['jacobi']['spectral_radius']:.4g}", f"{r['jacobi']['relaxed_radius']:.4g}",
+            f"{r['jacobi']['relaxation']:.3g}", f"{r['jacobi']['iterations_per_decade']:.3g}"]
+           + [f"{r['jacobi_gap_after'][k]:.2g}" for k in (1, 3, 30)] for task, r in conditioning.items()]
+    print_table(console, "Plain Jacobi along the prediction (each joint its own cost; slmpc.analysis.jacobi)",
+                ("task", "spectral radius", "best relaxed radius", "relaxation", "iterations / decade",
+                 "gap after 1", "after 3", "after 30"), jac, left=(0,))
 
 
 if __name__ == "__main__":
