@@ -116,6 +116,8 @@ def test_coupled_conditioning_explains_where_the_iterations_hold():
     # chain and raises the coupled cost there, where the cooperative one never does
     assert torque["jacobi"]["spectral_radius"] > 1.0 and torque["jacobi_gap_after"][30] > 1.0
     assert pd["jacobi"]["spectral_radius"] < 1.0 <= torque["jacobi"]["spectral_radius"]
+    # the inner PD's stiff joints: explicit Euler over one step would blow them up
+    assert pd["euler_growth_per_step"] > 2.0 and pd["fastest_mode_per_step"] > torque["fastest_mode_per_step"]
 
 
 def test_write_results_replaces_only_the_sections_run(tmp_path):

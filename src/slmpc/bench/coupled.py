@@ -26,7 +26,10 @@ Sections:
   centralized optimum left after 1, 2, 3 and 30 cooperative iterations from the
   frozen plan. Beside them, the plain Jacobi iteration along the prediction
   (:mod:`slmpc.analysis.jacobi`: each joint re-plans its own cost): its rate and the
-  gaps it leaves, which may grow.
+  gaps it leaves, which may grow. And how stiff the coupled Fixed-State model is over
+  one step (``fastest_mode_per_step``, ``max |lambda| dt``, and explicit Euler's growth
+  ``max |1 + lambda dt|``): what a pass that applied the model without forming its
+  exponential would have to integrate.
 
 ``--section NAME`` (repeatable) runs only those sections; they replace theirs in the
 results JSON (``slmpc.reporting.write_results``).
@@ -304,12 +307,17 @@ def measure_conditioning(quick: bool = False) -> dict:
             kappa["mass_blocks"] = float(lam[-1] / lam[0])
         lam = np.linalg.eigvalsh(P)
         rate = (kappa["frozen_blocks"] - 1.0) / (kappa["frozen_blocks"] + 1.0)
+        # how stiff the coupled Fixed-State model is over one step: a pass that applied it
+        # without forming its exponential would need to integrate these modes stably
+        modes = np.linalg.eigvals(model.factorized(x0)[0]) * mpc["dt"]
         out[task] = {"kappa_P": float(lam[-1] / lam[0]), "kappa_frozen_blocks": kappa["frozen_blocks"],
                      "kappa_exact_blocks": kappa["exact_blocks"], "kappa_mass_blocks": kappa.get("mass_blocks"),
                      "mass_gap_after": mass_gaps or None,
                      "iterations_per_decade": float(np.log(10.0) / (-2.0 * np.log(rate))) if rate > 0 else 0.0,
                      "frozen_gap": gap0, "optimum": best, "gap_after": gaps,
                      "jacobi": jacobi_rate(problem), "jacobi_gap_after": jacobi_gaps,
+                     "fastest_mode_per_step": float(np.abs(modes).max()),
+                     "euler_growth_per_step": float(np.abs(1.0 + modes).max()),
                      "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
     return out
 
@@ -416,6 +424,11 @@ def _print_conditioning(console, conditioning: dict) -> None:
     print_table(console, "Plain Jacobi along the prediction (each joint its own cost; slmpc.analysis.jacobi)",
                 ("task", "spectral radius", "best relaxed radius", "relaxation", "iterations / decade",
                  "gap after 1", "after 3", "after 30"), jac, left=(0,))
+    stiff = [[task, f"{r['fastest_mode_per_step']:.3g}", f"{r['euler_growth_per_step']:.3g}"]
+             for task, r in conditioning.items()]
+    print_table(console, "The coupled Fixed-State model over one step", ("task", "max |lambda| dt",
+                                                                        "explicit Euler: max |1 + lambda dt|"),
+                stiff, left=(0,))
 
 
 if __name__ == "__main__":
