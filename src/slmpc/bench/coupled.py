@@ -286,9 +286,10 @@ def measure_conditioning(quick: bool = False) -> dict:
         gap0 = cost(z0) - best
         T0 = slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass").coordinates(x0) \
             if _mass_coordinates(model) else None
-        gaps, mass_gaps, jacobi_gaps = {}, {}, {}
+        gaps, mass_gaps = {}, {}
+        plain = jacobi(problem, z0, 30, box).costs
+        jacobi_gaps = {k: (plain[k] - best) / gap0 if gap0 > 0 else 0.0 for k in (1, 2, 3, 30)}
         for k in (1, 2, 3, 30):
-            jacobi_gaps[k] = (jacobi(problem, z0, k, box).costs[-1] - best) / gap0 if gap0 > 0 else 0.0
             res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks)
             gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
             if T0 is not None:
