@@ -88,7 +88,7 @@ def test_offset_free_overhead_section_times_every_filter():
     assert any(row[1].endswith(offset_free.PER_JOINT) for row in offset_free.rows({"overhead": out}))
 
 
-def test_coupled_conditioning_explains_where_the_iterations_hold():
+def test_coupled_conditioning_explains_where_the_iterations_hold(tmp_path):
     """The conditioning section on the two chain tasks: the coupled Hessian in the metric
     of the joints' blocks, and the cost gap the cooperative iterations leave, which never
     grows (the scheme's promise) and stays inside [0, 1] of the frozen plan's gap. The
@@ -118,6 +118,12 @@ def test_coupled_conditioning_explains_where_the_iterations_hold():
     assert pd["jacobi"]["spectral_radius"] < 1.0 <= torque["jacobi"]["spectral_radius"]
     # the inner PD's stiff joints: explicit Euler over one step would blow them up
     assert pd["euler_growth_per_step"] > 2.0 and pd["fastest_mode_per_step"] > torque["fastest_mode_per_step"]
+    for r in (pd, torque):  # the curves start at the frozen plan and carry the tables' counts
+        for name, key in (("cooperative", "gap_after"), ("mass", "mass_gap_after"), ("jacobi", "jacobi_gap_after")):
+            assert r["gap_curves"][name][0] == pytest.approx(1.0)
+            assert [r["gap_curves"][name][k] for k in (1, 2, 3, 30)] == [r[key][k] for k in (1, 2, 3, 30)]
+    figure = coupled.plot_conditioning(out, tmp_path)
+    assert figure.name == "iterations.png" and figure.stat().st_size > 10_000
 
 
 def test_write_results_replaces_only_the_sections_run(tmp_path):

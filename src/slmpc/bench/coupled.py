@@ -228,6 +228,11 @@ def _linear_quadratic(sizes: np.ndarray, times) -> dict:
             "quadratic_share": {int(N): float(b * N * N / (a * N + b * N * N)) if a + b > 0 else 0.0 for N in sizes}}
 
 
+#: iterations of the conditioning section's gap curves, and the counts its tables report
+CURVE = 30
+GAPS = (1, 2, 3, 30)
+
+
 def _block_metric(var, mask, blocks, n: int) -> np.ndarray:
     """The block-diagonal ``(n, n)`` matrix of the joints' ``blocks`` (padding left out)."""
     M = np.zeros((n, n))
@@ -286,15 +291,19 @@ def measure_conditioning(quick: bool = False) -> dict:
         gap0 = cost(z0) - best
         T0 = slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass").coordinates(x0) \
             if _mass_coordinates(model) else None
-        gaps, mass_gaps = {}, {}
-        plain = jacobi(problem, z0, 30, box).costs
-        jacobi_gaps = {k: (plain[k] - best) / gap0 if gap0 > 0 else 0.0 for k in (1, 2, 3, 30)}
-        for k in (1, 2, 3, 30):
-            res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks)
-            gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
-            if T0 is not None:
-                res = cooperate(P, q, const, lo, hi, z0, var, mask, k, box, blocks=blocks, coordinates=T0)
-                mass_gaps[k] = (res.costs[-1] - best) / gap0 if gap0 > 0 else 0.0
+
+        def curve(costs):  # the gap share after 0 ... CURVE iterations (held once the iterations stall)
+            costs = list(costs) + [costs[-1]] * (CURVE + 1 - len(costs))
+            return [(c - best) / gap0 if gap0 > 0 else 0.0 for c in costs[:CURVE + 1]]
+
+        # one run of CURVE iterations each: the first k of them are the k-iteration run's
+        curves = {"cooperative": curve(cooperate(P, q, const, lo, hi, z0, var, mask, CURVE, box, blocks=blocks).costs),
+                  "jacobi": curve(jacobi(problem, z0, CURVE, box).costs)}
+        if T0 is not None:
+            curves["mass"] = curve(cooperate(P, q, const, lo, hi, z0, var, mask, CURVE, box, blocks=blocks,
+                                             coordinates=T0).costs)
+        gaps, jacobi_gaps = ({k: curves[name][k] for k in GAPS} for name in ("cooperative", "jacobi"))
+        mass_gaps = {k: curves["mass"][k] for k in GAPS} if T0 is not None else {}
         own = P[var[:, :, None], var[:, None, :]]
         kappa = {}
         for name, used in (("frozen_blocks", blocks), ("exact_blocks", own)):
@@ -316,11 +325,37 @@ def measure_conditioning(quick: bool = False) -> dict:
                      "mass_gap_after": mass_gaps or None,
                      "iterations_per_decade": float(np.log(10.0) / (-2.0 * np.log(rate))) if rate > 0 else 0.0,
                      "frozen_gap": gap0, "optimum": best, "gap_after": gaps,
-                     "jacobi": jacobi_rate(problem), "jacobi_gap_after": jacobi_gaps,
+                     "jacobi": jacobi_rate(problem), "jacobi_gap_after": jacobi_gaps, "gap_curves": curves,
                      "fastest_mode_per_step": float(np.abs(modes).max()),
                      "euler_growth_per_step": float(np.abs(1.0 + modes).max()),
                      "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
     return out
+
+
+def plot_conditioning(conditioning: dict, out_dir) -> Path:
+    """The conditioning section's gap curves, a panel per task: the cost gap to the
+    centralized optimum, as a share of the frozen plan's, after each iteration from the
+    frozen plan, for the cooperative iterations (in the model's inputs and, where the
+    model has them, in mass coordinates) and plain Jacobi. Written to
+    ``out_dir/iterations.png``."""
+    from slmpc.reporting import pyplot, save_figure
+
+    plt = pyplot()
+    tasks = list(conditioning)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.2), sharey=True, squeeze=False)
+    styles = {"cooperative": ("cooperative, model's inputs", "C0", "-"),
+              "mass": ("cooperative, mass coordinates", "C2", "-"), "jacobi": ("plain Jacobi", "C3", "--")}
+    for ax, task in zip(axes[0], tasks):
+        for name, gaps in conditioning[task]["gap_curves"].items():
+            label, color, line = styles[name]
+            ax.semilogy(np.arange(len(gaps)), np.maximum(np.asarray(gaps, dtype=float), 1e-16), line, color=color,
+                        label=label)
+        ax.axhline(1.0, color="0.6", lw=0.8)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("iterations from the frozen plan")
+    axes[0][0].set_ylabel("cost gap / frozen plan's")
+    axes[0][0].legend(fontsize=7)
+    return save_figure(fig, Path(out_dir) / "iterations.png")
 
 
 def _timed(fn) -> float:
@@ -388,6 +423,7 @@ def main(argv=None) -> dict:
         _print_scaling(console, result["scaling"])
     if "conditioning" in result:
         _print_conditioning(console, result["conditioning"])
+        console.print(f"wrote {plot_conditioning(result['conditioning'], args.out)}")
     console.print(f"wrote {path}")
     return result
 
