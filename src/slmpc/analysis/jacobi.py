@@ -129,15 +129,20 @@ def jacobi(problem, z0: np.ndarray, iterations: int, box_solver=None) -> JacobiR
         raise ShapeError(f"z0 has shape {z.shape}, expected ({lay.n},) for {lay.S} segments of {lay.nu} inputs")
     plans, costs = [z.copy()], [lay.cost(z)]
     for _ in range(iterations):
-        qb = lay.linear_terms(z)
-        if box_solver is None:
-            zb = -np.linalg.solve(lay.blocks.P, qb[..., None])[..., 0]
-        else:
-            zb = np.asarray(box_solver(lay.blocks.P, qb, lay.blocks.lo, lay.blocks.hi, lay.gather(z)), dtype=float)
-        z = lay.scatter(zb, z)
-        plans.append(z.copy())
+        z = _iterate(lay, z, box_solver)
+        plans.append(z)
         costs.append(lay.cost(z))
     return JacobiResult(plans, costs)
+
+
+def _iterate(lay: _Layout, z: np.ndarray, box_solver=None) -> np.ndarray:
+    """One Jacobi iteration from the plan ``z``: every joint's best response at once."""
+    qb = lay.linear_terms(z)
+    if box_solver is None:
+        zb = -np.linalg.solve(lay.blocks.P, qb[..., None])[..., 0]
+    else:
+        zb = np.asarray(box_solver(lay.blocks.P, qb, lay.blocks.lo, lay.blocks.hi, lay.gather(z)), dtype=float)
+    return lay.scatter(zb, z)
 
 
 def jacobi_map(problem) -> tuple[np.ndarray, np.ndarray]:
@@ -154,14 +159,10 @@ def jacobi_map(problem) -> tuple[np.ndarray, np.ndarray]:
     h : (n,) array
     """
     lay = _Layout(problem)
-    n = lay.n
-    h = jacobi(problem, np.zeros(n), 1).plans[1]
+    eye = np.eye(lay.n)
+    h = _iterate(lay, np.zeros(lay.n))
     # affine: the columns are the responses to unit plans, less h
-    M = np.empty((n, n))
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = 1.0
-        M[:, i] = jacobi(problem, e, 1).plans[1] - h
+    M = np.stack([_iterate(lay, eye[i]) - h for i in range(lay.n)], axis=1)
     return M, h
 
 
