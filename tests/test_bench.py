@@ -118,6 +118,7 @@ def test_coupled_conditioning_explains_where_the_iterations_hold(tmp_path):
     assert pd["jacobi"]["spectral_radius"] < 1.0 <= torque["jacobi"]["spectral_radius"]
     # the inner PD's stiff joints: explicit Euler over one step would blow them up
     assert pd["euler_growth_per_step"] > 2.0 and pd["fastest_mode_per_step"] > torque["fastest_mode_per_step"]
+    assert pd["matrix_free_products_per_step"] > torque["matrix_free_products_per_step"] >= 1
     for r in (pd, torque):  # the curves start at the frozen plan and carry the tables' counts
         for name, key in (("cooperative", "gap_after"), ("mass", "mass_gap_after"), ("jacobi", "jacobi_gap_after")):
             assert r["gap_curves"][name][0] == pytest.approx(1.0)

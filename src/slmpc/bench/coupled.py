@@ -29,7 +29,8 @@ Sections:
   gaps it leaves, which may grow. And how stiff the coupled Fixed-State model is over
   one step (``fastest_mode_per_step``, ``max |lambda| dt``, and explicit Euler's growth
   ``max |1 + lambda dt|``): what a pass that applied the model without forming its
-  exponential would have to integrate.
+  exponential would have to integrate, and how many products with the model the exact
+  step takes that way (``matrix_free_products_per_step``, SciPy's ``expm_multiply``).
 
 ``--section NAME`` (repeatable) runs only those sections; they replace theirs in the
 results JSON (``slmpc.reporting.write_results``).
@@ -320,6 +321,7 @@ def measure_conditioning(quick: bool = False) -> dict:
         # how stiff the coupled Fixed-State model is over one step: a pass that applied it
         # without forming its exponential would need to integrate these modes stably
         modes = np.linalg.eigvals(model.factorized(x0)[0]) * mpc["dt"]
+        products = _exact_step_products(model, x0, mpc["dt"])
         out[task] = {"kappa_P": float(lam[-1] / lam[0]), "kappa_frozen_blocks": kappa["frozen_blocks"],
                      "kappa_exact_blocks": kappa["exact_blocks"], "kappa_mass_blocks": kappa.get("mass_blocks"),
                      "mass_gap_after": mass_gaps or None,
@@ -328,8 +330,40 @@ def measure_conditioning(quick: bool = False) -> dict:
                      "jacobi": jacobi_rate(problem), "jacobi_gap_after": jacobi_gaps, "gap_curves": curves,
                      "fastest_mode_per_step": float(np.abs(modes).max()),
                      "euler_growth_per_step": float(np.abs(1.0 + modes).max()),
+                     "matrix_free_products_per_step": products[0], "norm_estimate_products": products[1],
                      "bounds_active_at_optimum": int(np.sum((z_opt <= lo + 1e-9) | (z_opt >= hi - 1e-9)))}
     return out
+
+
+def _exact_step_products(model, x, dt: float) -> tuple[int, int]:
+    """``(per_step, estimate)``: how many products with the coupled Fixed-State model
+    (at ``x``, ``[[A, B, c], [0, 0, 0]] dt``) one exact prediction step takes when the
+    model is only applied, never formed: SciPy's ``expm_multiply`` (Al-Mohy & Higham's
+    truncated Taylor series with scaling), counted through a ``LinearOperator``.
+    ``per_step`` are the single products of the propagation; ``estimate`` the block
+    products of its norm estimates, which one control step could share over the
+    horizon."""
+    from scipy.sparse.linalg import LinearOperator, expm_multiply
+
+    A, B, c = model.factorized(x)
+    nx, nu = B.shape
+    M = np.zeros((nx + nu + 1, nx + nu + 1))
+    M[:nx, :nx], M[:nx, nx:nx + nu], M[:nx, -1] = A, B, c
+    M *= dt
+    count = {"single": 0, "block": 0}
+
+    def counted(kind, product):
+        def apply(v):
+            count[kind] += 1 if v.ndim == 1 else v.shape[1]
+            return product(v)
+        return apply
+
+    op = LinearOperator(M.shape, matvec=counted("single", lambda v: M @ v), dtype=float,
+                        rmatvec=counted("block", lambda v: M.T @ v), matmat=counted("block", lambda V: M @ V),
+                        rmatmat=counted("block", lambda V: M.T @ V))
+    v = np.concatenate([x, np.asarray(model.equilibrium_input(x), dtype=float), [1.0]])
+    expm_multiply(op, v, traceA=float(np.trace(M)))
+    return count["single"], count["block"]
 
 
 def plot_conditioning(conditioning: dict, out_dir) -> Path:
@@ -461,11 +495,12 @@ def _print_conditioning(console, conditioning: dict) -> None:
     print_table(console, "Plain Jacobi along the prediction (each joint its own cost; slmpc.analysis.jacobi)",
                 ("task", "spectral radius", "best relaxed radius", "relaxation", "iterations / decade",
                  "gap after 1", "after 3", "after 30"), jac, left=(0,))
-    stiff = [[task, f"{r['fastest_mode_per_step']:.3g}", f"{r['euler_growth_per_step']:.3g}"]
+    stiff = [[task, f"{r['fastest_mode_per_step']:.3g}", f"{r['euler_growth_per_step']:.3g}",
+              str(r["matrix_free_products_per_step"]), str(r["norm_estimate_products"])]
              for task, r in conditioning.items()]
-    print_table(console, "The coupled Fixed-State model over one step", ("task", "max |lambda| dt",
-                                                                        "explicit Euler: max |1 + lambda dt|"),
-                stiff, left=(0,))
+    print_table(console, "The coupled Fixed-State model over one step",
+                ("task", "max |lambda| dt", "explicit Euler: max |1 + lambda dt|",
+                 "exact step, matrix-free: products", "its norm estimates: products"), stiff, left=(0,))
 
 
 if __name__ == "__main__":
