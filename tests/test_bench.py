@@ -138,3 +138,19 @@ def test_write_results_replaces_only_the_sections_run(tmp_path):
     assert data["machine"] == {"cpu": "a"} and data["section_machines"] == {"two": {"cpu": "b"}}
     write_results(path, {"machine": {"cpu": "c"}, "two": {"y": 4}})  # no sections: the whole file
     assert json.loads(path.read_text()) == {"machine": {"cpu": "c"}, "two": {"y": 4}}
+
+
+def test_coupled_matrix_free_section_counts_and_extrapolates():
+    """The matrix-free product section on two sizes: its ratios are the counts times the
+    measured products' quotient, and the break-even sizes solve their fitted equation."""
+    from slmpc.bench import coupled
+
+    out = coupled.measure_matrix_free(sizes=(4, 8), repeats=1)
+    for r in out["sizes"].values():
+        for model, count in r["products_per_step"].items():
+            assert isinstance(count, int) and count >= 1
+            assert r["ratio"][model] == pytest.approx(count * r["matrix_free_product_us"] / r["dense_product_us"])
+    (a, b), c = out["break_even"]["free_us"], out["break_even"]["dense_us_per_N2"]
+    for model in ("torque", "inner PD"):
+        N, count = out["break_even"][model], out["sizes"][8]["products_per_step"][model]
+        assert N > 0 and count * (a + b * N) == pytest.approx(c * N * N)

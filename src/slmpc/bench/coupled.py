@@ -32,6 +32,11 @@ Sections:
   exponential would have to integrate, and how many products with the model the exact
   step takes that way (``matrix_free_products_per_step``, SciPy's ``expm_multiply``).
 
+- ``matrix_free``: what a pass linear in N would pay: one product with the coupled
+  model applied in ``O(N)`` (``slmpc.models._chain_recursions``) against the formed
+  step's dense product, N = 4 ... 64, the products an exact step takes that way, and
+  the break-even N extrapolated.
+
 ``--section NAME`` (repeatable) runs only those sections; they replace theirs in the
 results JSON (``slmpc.reporting.write_results``).
 """
@@ -229,6 +234,68 @@ def _linear_quadratic(sizes: np.ndarray, times) -> dict:
             "quadratic_share": {int(N): float(b * N * N / (a * N + b * N * N)) if a + b > 0 else 0.0 for N in sizes}}
 
 
+def measure_matrix_free(sizes=(4, 8, 16, 32, 64), repeats: int = 5) -> dict:
+    """What a pass linear in N would pay on planar chains of N joints, measured: one
+    product with the coupled Fixed-State model applied in ``O(N)`` and never formed
+    (``slmpc.models._chain_recursions.fixed_state_product``: a solve with ``D``, a
+    product with ``C``; its cosines, factor and gravity made once) against one product with the formed
+    exact step ``[Ad, Bd, cd]`` (``2N x (3N + 1)``, what the iterations' passes do), both
+    in compiled loops (best of ``repeats``, per product); and how many products the
+    exact step takes matrix-free (``_exact_step_products``) at torque level and
+    under the inner PD (kp 20, kd 5). ``ratio`` is that count times the matrix-free
+    product over the dense one: above 1 the matrix-free pass is the slower."""
+    from slmpc.discretization import zoh
+    from slmpc.models._chain_recursions import (chain_generators, fixed_state_operator, repeat_dense_product,
+                                                repeat_fixed_state_apply)
+
+    out = {}
+    for n in sizes:
+        arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+        x0 = np.concatenate([np.full(n, -0.3), 0.3 * np.ones(n)])
+        l, f, kappa = chain_generators(arm.m, arm.l, arm.lc, arm.inertia)
+        A, B, c = arm.factorized(x0)
+        Ad, Bd, cd = (v[0] for v in zoh(A[None], B[None], c[None], 0.01))
+        step = np.ascontiguousarray(np.concatenate([Ad, Bd, cd[:, None]], axis=1))
+        x, u = np.ones(2 * n), np.ones(n)
+        v = np.concatenate([x, u, [1.0]])
+        count = max(1, int(2e5 / (n * n)))
+
+        c_, s_, w_, h_, lam_, g0_, _ = fixed_state_operator(l, f, kappa, arm._mu, arm.g, x0[:n], x0[n:])
+
+        def free():  # the operator made once, as a control step would; each product allocates nothing
+            return repeat_fixed_state_apply(l, f, arm.friction, c_, s_, w_, h_, lam_, g0_, x, u, count)
+
+        def dense():
+            return repeat_dense_product(step, v, count)
+
+        free(), dense()
+        t_free = min(_timed(free) for _ in range(repeats)) / count
+        t_dense = min(_timed(dense) for _ in range(repeats)) / count
+        products = {"torque": _exact_step_products(arm, x0, 0.01)[0],
+                    "inner PD": _exact_step_products(slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0), x0, 0.01)[0]}
+        out[n] = {"matrix_free_product_us": 1e6 * t_free, "dense_product_us": 1e6 * t_dense,
+                  "products_per_step": products,
+                  "ratio": {k: p * t_free / t_dense for k, p in products.items()}}
+    return {"sizes": out, "break_even": _break_even(out)}
+
+
+def _break_even(sizes: dict) -> dict:
+    """Where the matrix-free exact step would catch up, extrapolated: ``t_free = a + b N``
+    and ``t_dense = c N^2`` fitted (least squares) to the measured products, the count of
+    products a step taken at the largest N (on these chains it does not fall with N), and
+    ``N`` solving ``count (a + b N) = c N^2``."""
+    N = np.asarray(list(sizes), dtype=float)
+    free = np.array([r["matrix_free_product_us"] for r in sizes.values()])
+    dense = np.array([r["dense_product_us"] for r in sizes.values()])
+    a, b = np.linalg.lstsq(np.stack([np.ones_like(N), N], axis=1), free, rcond=None)[0]
+    c = float(dense @ N**2 / (N**2 @ N**2))
+    last = sizes[list(sizes)[-1]]["products_per_step"]
+    out = {"free_us": [float(a), float(b)], "dense_us_per_N2": c}
+    for model, count in last.items():  # c N^2 - count b N - count a = 0, the positive root
+        out[model] = float((count * b + np.sqrt((count * b) ** 2 + 4.0 * c * count * a)) / (2.0 * c))
+    return out
+
+
 #: iterations of the conditioning section's gap curves, and the counts its tables report
 CURVE = 30
 GAPS = (1, 2, 3, 30)
@@ -398,7 +465,7 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-SECTIONS = ("convergence", "scaling", "conditioning")
+SECTIONS = ("convergence", "scaling", "conditioning", "matrix_free")
 
 
 def run(quick: bool = False, progress=None, sections=SECTIONS) -> dict:
@@ -408,7 +475,8 @@ def run(quick: bool = False, progress=None, sections=SECTIONS) -> dict:
 
     measure = {"convergence": lambda: measure_convergence(quick, progress),
                "scaling": lambda: measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
-               "conditioning": lambda: measure_conditioning(quick)}
+               "conditioning": lambda: measure_conditioning(quick),
+               "matrix_free": lambda: measure_matrix_free((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5)}
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         raise ValueError(f"sections has {unknown}, expected some of {list(SECTIONS)}")
@@ -455,6 +523,15 @@ def main(argv=None) -> dict:
         print_table(console, "Frozen and iterated Coupled Torque (QP)", COLUMNS, rows(result), left=(0, 1))
     if "scaling" in result:
         _print_scaling(console, result["scaling"])
+    if "matrix_free" in result:
+        free = [[str(n), f"{r['matrix_free_product_us']:.3f}", f"{r['dense_product_us']:.3f}"]
+                + [f"{r['products_per_step'][k]} ({r['ratio'][k]:.3g}x)" for k in ("torque", "inner PD")]
+                for n, r in result["matrix_free"]["sizes"].items()]
+        even = result["matrix_free"]["break_even"]
+        free.append(["break-even N (extrapolated)", "", ""] + [f"{even[k]:.0f}" for k in ("torque", "inner PD")])
+        print_table(console, "The coupled model applied in O(N), not formed: one product, and an exact step's",
+                    ("N", "matrix-free product [us]", "dense product [us]", "torque: products a step (time vs dense)",
+                     "inner PD: products a step (time vs dense)"), free)
     if "conditioning" in result:
         _print_conditioning(console, result["conditioning"])
         console.print(f"wrote {plot_conditioning(result['conditioning'], args.out)}")
