@@ -19,3 +19,14 @@ def test_verdicts(tmp_path):
     body, verdict, reason = prose_coupling({"arm": _runs(0.5, 0.01), "torque": torque}, tmp_path / "f.png")
     assert verdict == "partly" and 'only in mass coordinates (k = 1) on "torque"' in reason
     assert 'in the model\'s inputs (k <= 3) on "arm"' in reason and 'loses the goal on "arm" and "torque"' in reason and "| torque | CT mass k=1 |" in body
+
+
+def test_the_plain_jacobi_rates_join_the_section(tmp_path):
+    from slmpc.analysis.coupling import measure_jacobi
+
+    jacobi = measure_jacobi(quick=True)
+    assert set(jacobi) == {"7-joint chain, inner PD", "7-joint chain, torque", "soft arm"}
+    assert jacobi["7-joint chain, torque"]["spectral_radius"] > 1.0 > jacobi["7-joint chain, inner PD"]["spectral_radius"]
+    body = prose_coupling({"arm": _runs(0.5, 0.01)}, tmp_path / "f.png", jacobi)[0]
+    assert "Why the iterations are cooperative" in body and "| 7-joint chain, torque | 1.32" in body
+    assert "Why the iterations are cooperative" not in prose_coupling({"arm": _runs(0.5, 0.01)}, tmp_path / "f.png")[0]

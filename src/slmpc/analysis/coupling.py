@@ -11,7 +11,8 @@ coupling (``k = 0``), with ``k`` cooperative iterations (:mod:`slmpc.solvers.coo
 and, where the arm has them, with one iteration a step in the mass coordinates
 (``coupling_coordinates="mass"``), the exact QP throughout, against Taylor-QP.
 
-Layers: :func:`measure_coupling` (runs), :func:`plot_coupling` (figure),
+Layers: :func:`measure_coupling` (runs), :func:`measure_jacobi` (the plain Jacobi
+iteration's rate at each start), :func:`plot_coupling` (figure),
 :func:`prose_coupling` (Markdown and verdict), :func:`section_coupling` (the section).
 """
 
@@ -95,6 +96,21 @@ def measure_coupling(quick: bool = False, progress=None) -> dict:
     return out
 
 
+def measure_jacobi(quick: bool = False) -> dict:
+    """At each arm's start: the rate of the plain Jacobi iteration along the prediction
+    (:func:`slmpc.analysis.jacobi.jacobi_rate`), the iteration that would keep Coupled
+    Torque linear in N."""
+    from ..controllers import MPC
+    from .jacobi import jacobi_rate
+
+    out = {}
+    for name, (model, q0, qg, opts, _) in _tasks(quick).items():
+        x0, goal = model.goal_state(q0), model.goal_state(qg)
+        ctrl = MPC(model, solver="qp", linearization="coupled_torque", coupling_iterations=1, **opts)
+        out[name] = jacobi_rate(ctrl.build_problem(x0, goal, ctrl.goal_input(goal)))
+    return out
+
+
 def plot_coupling(data: dict, out_dir):
     """Joint-position error over time, one panel per arm."""
     plt = pyplot()
@@ -109,8 +125,9 @@ def plot_coupling(data: dict, out_dir):
     return save_figure(fig, out_dir, "coupling_iterations")
 
 
-def prose_coupling(data: dict, path) -> tuple[str, str, str]:
-    """``(body, verdict, reason)``."""
+def prose_coupling(data: dict, path, jacobi: dict | None = None) -> tuple[str, str, str]:
+    """``(body, verdict, reason)``; ``jacobi`` (:func:`measure_jacobi`), where given,
+    adds why the iterations are cooperative rather than plain Jacobi."""
     rows = []
     for name, runs in data.items():
         for label, r in runs.items():
@@ -140,6 +157,26 @@ reference.
 
 {figure(path, "Joint-position error under frozen (k = 0) and iterated Coupled Torque, and Taylor-QP")}
 """
+    if jacobi:
+        rates = md_table(["arm", "spectral radius", "best relaxed radius", "iterations per decade"],
+                         [[name, r["spectral_radius"], r["relaxed_radius"], r["iterations_per_decade"]]
+                          for name, r in jacobi.items()])
+        body += f"""
+Why the iterations are cooperative. The simplest iteration would be plain Jacobi: every
+joint re-plans its *own* cost with its coupling recomputed along the predicted trajectory.
+With the coupling from an `O(N)` inverse-dynamics pass, its iterations would stay linear
+in N. Its fixed point, though, is where each joint is content alone, not the coupled
+optimum, and at each arm's start it contracts slowly or not at all (unconstrained, at the
+best fixed relaxation too; `slmpc.analysis.jacobi`):
+
+{rates}
+
+The cooperative iterations give each joint the whole coupled cost instead. That takes a
+pass over the dense coupled model, `O(H N^2)` an iteration.
+`benchmarks/bench_coupled.py --section matrix_free` measures the alternative: the model
+applied in `O(N)` without being formed. On planar chains up to N = 64 the exact step
+taken that way is slower than the dense pass.
+"""
     if frozen_fails and iterated_holds == frozen_fails:
         verdict = "partly"
         forms = [f"in the model's inputs (k <= {ITERATIONS[-1]}) on {_names(own)}"] if own else []
@@ -165,9 +202,11 @@ def _names(arms) -> str:
 def section_coupling(out_dir, quick: bool = False, progress=None) -> Section:
     """Report section: frozen against iterated Coupled Torque."""
     data = measure_coupling(quick, progress)
+    jacobi = measure_jacobi(quick)
     path = plot_coupling(data, out_dir)
-    body, verdict, reason = prose_coupling(data, path)
+    body, verdict, reason = prose_coupling(data, path, jacobi)
     numbers = {f"{arm}|{label}": {k: v for k, v in r.items() if k not in ("t", "error")}
                for arm, runs in data.items() for label, r in runs.items()}
+    numbers.update({f"{arm}|plain Jacobi": r for arm, r in jacobi.items()})
     title = "7. Chapters 4 and 7, Coupled Torque on coupled arms — frozen coupling against iterated"
     return Section("coupling", title, body, verdict, reason, [path], numbers)
