@@ -142,3 +142,5 @@ def test_refuses_a_step_without_its_coupled_model_and_a_plan_of_the_wrong_shape(
         jacobi(dataclasses.replace(problem, coupled=None), np.zeros(12), 1)
     with pytest.raises(ShapeError, match=r"z0 has shape \(5,\), expected \(12,\)"):
         jacobi(problem, np.zeros(5), 1)
+    with pytest.raises(ParameterError, match="iterations"):
+        jacobi(problem, np.zeros(12), -1)

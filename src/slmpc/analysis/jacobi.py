@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._validate import positive_int
 from ..errors import ParameterError, ShapeError
 from ..solvers.cooperative import block_variables
 from ..solvers.qp import condense
@@ -123,6 +124,7 @@ def jacobi(problem, z0: np.ndarray, iterations: int, box_solver=None) -> JacobiR
     -------
     JacobiResult
     """
+    iterations = positive_int(iterations, "iterations", minimum=0)
     lay = _Layout(problem)
     z = np.asarray(z0, dtype=float).copy()
     if z.shape != (lay.n,):
