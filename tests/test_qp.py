@@ -549,6 +549,26 @@ def _direct_and_transcribed(model, linearization, estimator=lambda: None, **opti
     return direct, transcribed
 
 
+def _closed_loop_states(model, ctrl, x0, goal, steps: int) -> list:
+    """The plant's states along ``steps`` steps of ``ctrl`` from ``x0`` (dt 0.01)."""
+    plant = slmpc.simulation.Plant(model, x0)
+    states = []
+    for _ in range(steps):
+        states.append(plant.x.copy())
+        plant.step(ctrl.step(plant.x, goal), 0.01)
+    return states
+
+
+def _assert_numpy_path_agrees(model, direct, options, states, goal):
+    """The NumPy solver (``jit=False``) gives ``direct``'s commands on ``states``; returns
+    that controller."""
+    numpy = slmpc.MPC(model, linearization="coupled_torque", solver="qp", jit=False, **options)
+    direct.reset()
+    for x in states:
+        np.testing.assert_allclose(numpy.step(x, goal), direct.step(x, goal), rtol=1e-7, atol=1e-7)
+    return numpy
+
+
 def _assert_same_steps(direct, transcribed, states, goal, measure=lambda x: x):
     """Both controllers on the same states: the same commands, plans, costs and records;
     returns how many steps took the direct path (``data.step_model`` left empty)."""
@@ -653,19 +673,12 @@ def test_direct_step_equals_the_transcribed_step_in_mass_coordinates():
                    terminal="lqr", coupling_iterations=2, coupling_coordinates="mass")
     direct, transcribed = _direct_and_transcribed(arm, "coupled_torque", **options)
     x0, goal = arm.goal_state(np.full(n, -0.3)), arm.goal_state(np.full(n, 0.2))
-    plant = slmpc.simulation.Plant(arm, x0)
-    states = []
-    for _ in range(25):
-        states.append(plant.x.copy())
-        plant.step(transcribed.step(plant.x, goal), 0.01)
+    states = _closed_loop_states(arm, transcribed, x0, goal, 25)
     assert transcribed.last_result.info["coupling"]["coordinates"] == "mass"
     assert np.any(np.abs(np.array([r.u for r in transcribed.records])) >= 60.0 - 1e-9)  # bounds active
     transcribed.reset()
     assert _assert_same_steps(direct, transcribed, states, goal) == len(states)
-    numpy = slmpc.MPC(arm, linearization="coupled_torque", solver="qp", jit=False, **options)
-    direct.reset()
-    for x in states[:8]:
-        np.testing.assert_allclose(numpy.step(x, goal), direct.step(x, goal), rtol=1e-7, atol=1e-7)
+    _assert_numpy_path_agrees(arm, direct, options, states[:8], goal)
 
 
 def test_direct_step_is_not_taken_where_the_step_needs_its_problem():

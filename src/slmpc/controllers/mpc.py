@@ -183,6 +183,11 @@ class MPC:
         coordinates (:meth:`~slmpc.models.base.Model.input_coordinates`), in which a
         torque-driven chain's joints are nearly independent (:class:`~slmpc.problem.OCP`);
         needs ``solver="qp"``.
+    coupling_model : str
+        The coupled model the iterations descend on: ``"fixed_state"`` (default, formed:
+        ``O(H N^2)`` an iteration) or ``"semi_implicit"``, a planar chain's Fixed-State
+        model stepped semi-implicitly and applied in ``O(N)`` a step, so each iteration is
+        ``O(H N)`` (:mod:`slmpc.problem.chain_coupling`); the QP runs it compiled.
     time_budget : float or None
         Seconds for the whole step, for an anytime solver (the GAs): the solver gets
         what transcription left of it, less a reserve for what may follow its last
@@ -246,13 +251,14 @@ class MPC:
                  history: int | None = None, time_budget: float | None = None, estimator=None,
                  coupling_iterations: int = 0, linearize_along: str = "start", split: bool = False,
                  terminal: str = "Q_f", q_min=None, q_max=None, qd_max=None, limits: str = "none",
-                 limit_weight=None, coupling_coordinates: str = "input", **options):
+                 limit_weight=None, coupling_coordinates: str = "input", coupling_model: str = "fixed_state",
+                 **options):
         self.ocp = OCP.create(model, linearization=linearization, dt=dt, horizon=horizon, segments=segments,
                               Q=Q, R=R, Q_f=Q_f, u_min=u_min, u_max=u_max, discretization=discretization,
                               integrator=integrator, coupling_iterations=coupling_iterations,
                               linearize_along=linearize_along, terminal=terminal, q_min=q_min, q_max=q_max,
                               qd_max=qd_max, limits=limits, limit_weight=limit_weight,
-                              coupling_coordinates=coupling_coordinates)
+                              coupling_coordinates=coupling_coordinates, coupling_model=coupling_model)
         for label, value, choices in (("fallback", fallback, FALLBACKS),
                                       ("on_invalid_state", on_invalid_state, INVALID_STATE_POLICIES),
                                       ("on_error", on_error, ERROR_POLICIES)):

@@ -22,7 +22,11 @@ from ._expm import expm
 
 @dataclass(frozen=True)
 class DiscreteBlocks:
-    """``x[k+1] = Ad x[k] + Bd u[k] + cd`` per block: ``(J, ns, ns)``, ``(J, ns, nb)``, ``(J, ns)``."""
+    """``x[k+1] = Ad x[k] + Bd u[k] + cd`` per block: ``(J, ns, ns)``, ``(J, ns, nb)``, ``(J, ns)``.
+
+    ``applied``: the same model in a form applied without the matrices, where one is
+    kept (iterated Coupled Torque's ``coupling_model="semi_implicit"``:
+    :class:`~slmpc.problem.chain_coupling.SemiImplicitStep`), else ``None``."""
 
     Ad: np.ndarray
     Bd: np.ndarray
@@ -30,6 +34,7 @@ class DiscreteBlocks:
     index: BlockIndex
     dt: float
     method: str
+    applied: object = None
 
 
 def euler(A, B, c, dt):

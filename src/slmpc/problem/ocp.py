@@ -36,6 +36,7 @@ from ..linearization.blocks import AffineBlocks, BlockIndex, full_block, partiti
 from ..models.base import Model
 from ._coupled_torque_kernel import METHODS, OK, PADE6, PADE13, coupled_torque_step
 from ._target_kernel import offset_target
+from .chain_coupling import SemiImplicitStep, check_coupling_model
 from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
@@ -114,6 +115,16 @@ class OCP:
         inputs are strongly coupled through ``D^-1``; in these coordinates hardly
         (``benchmarks/bench_coupled.py``, section ``conditioning``). Needs one input per
         joint, a model that declares the coordinates (rigid arms, the inner PD) and the QP.
+    coupling_model : str
+        The coupled model the cooperative iterations lower the cost of: ``"fixed_state"``
+        (default: the Fixed-State model at the step's state, discretized as
+        ``discretization`` says, formed: each iteration ``O(H N^2)``) or
+        ``"semi_implicit"``: the same frozen model stepped by semi-implicit Euler
+        (implicit in the joint PD and the friction, explicit in the Coriolis term) and
+        applied without being formed, ``O(N)`` a step, so each iteration is ``O(H N)``
+        and the set-up makes no ``2N x 2N`` exponential (:mod:`slmpc.problem.chain_coupling`).
+        Planar chains (at torque level, or under an inner PD compensating their own
+        gravity or none), ``coupling_coordinates="input"``, diagonal ``Q`` and ``R``.
     terminal : str
         ``"Q_f"`` (default): the terminal weight is ``Q_f``. ``"lqr"``: it is the
         infinite-horizon cost-to-go of the model linearized at the goal (the solution
@@ -154,13 +165,14 @@ class OCP:
     limits: str = "none"
     limit_weight: float | None = None
     coupling_coordinates: str = "input"
+    coupling_model: str = "fixed_state"
 
     @classmethod
     def create(cls, model: Model, linearization: str = "coupled_torque", dt: float = 0.02, horizon: int = 25,
                segments: int = 5, Q=None, R=None, Q_f=None, u_min=None, u_max=None, discretization: str = "zoh",
                integrator: str = "rk4", coupling_iterations: int = 0, linearize_along: str = "start",
                terminal: str = "Q_f", q_min=None, q_max=None, qd_max=None, limits: str = "none",
-               limit_weight=None, coupling_coordinates: str = "input") -> OCP:
+               limit_weight=None, coupling_coordinates: str = "input", coupling_model: str = "fixed_state") -> OCP:
         """A validated OCP. ``Q`` (default identity), ``R`` (default ``1e-3 I``) and
         ``Q_f`` (default ``Q``) may be scalars, diagonals or full matrices; ``u_min``
         and ``u_max`` default to the model's bounds. With ``limits="soft"`` or
@@ -203,9 +215,11 @@ class OCP:
             raise ParameterError(f"coupling_iterations ({coupling_iterations}) iterate a box-constrained coupled "
                                  f"QP, which has no state limits; with limits={limits!r} use coupling_iterations=0")
         _check_coordinates(model, coupling_coordinates, coupling_iterations)
+        check_coupling_model(model, coupling_model, coupling_iterations, coupling_coordinates, Q, R)
         return cls(model, dt, horizon, segments, _frozen(Q), _frozen(R), _frozen(Q_f), _frozen(lo), _frozen(hi),
                    linearization, discretization, integrator, coupling_iterations, linearize_along, terminal,
-                   _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight, coupling_coordinates)
+                   _frozen(q_lo), _frozen(q_hi), _frozen(qd_hi), limits, limit_weight, coupling_coordinates,
+                   coupling_model)
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:
@@ -242,6 +256,10 @@ class OCP:
             arr.flags.writeable = False
         data = OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
         data.no_force = (np.zeros(model.nx), np.zeros(0))
+        if self.coupling_model == "semi_implicit":
+            data.chain_coupling = check_coupling_model(model, self.coupling_model, self.coupling_iterations,
+                                                       self.coupling_coordinates, self.Q, self.R)
+            data.r_diag = np.ascontiguousarray(np.diag(self.R), dtype=float)
         data.no_refs = np.zeros((index.n_blocks, 1, index.inputs.shape[1]))
         scale = model.joint_force_scale() if self.linearization != "taylor" else None
         if scale is not None:
@@ -476,7 +494,15 @@ class OCP:
         if blocks is None:
             return None
         coupled = None
-        if self.coupling_iterations:  # the full Fixed-State model, as _coupled makes it
+        if self.coupling_iterations and self.coupling_model == "semi_implicit":  # applied, not formed: O(N)
+            chain = data.chain_coupling.operator(x, disturbance, data.r_diag, self.dt)
+            if chain is None:
+                return None
+            step = SemiImplicitStep(chain, data.chain_coupling, x.copy(), disturbance, self.dt,
+                                    self.coupling_coordinates == "mass")
+            coupled = (step, None, None, x[None], x_goal[None, None], u_goal[None, None], self.Q[None],
+                       self.R[None], Q_f_full[None], self.u_min[None], self.u_max[None], None)
+        elif self.coupling_iterations:  # the full Fixed-State model, as _coupled makes it
             full = data.coupled_index
             if full is None:
                 full = data.coupled_index = full_block(self.model.nx, self.model.nu)
@@ -553,7 +579,18 @@ class OCP:
         full = data.coupled_index
         if full is None:
             full = data.coupled_index = full_block(self.model.nx, self.model.nu)
-        disc = self._coupled_compiled(data, full, x, u_start, disturbance, factorization)
+        if self.coupling_model == "semi_implicit":
+            # formed for the problem's predictions and NumPy path, applied for the compiled iterations
+            x = np.ascontiguousarray(x, dtype=float)
+            Ad, Bd, cd = data.chain_coupling.matrices(x, disturbance, self.dt)
+            require_finite("the coupled model of iterated Coupled Torque", Ad=Ad, Bd=Bd, cd=cd)
+            chain = data.chain_coupling.operator(x, disturbance, data.r_diag, self.dt)
+            applied = None if chain is None else \
+                SemiImplicitStep(chain, data.chain_coupling, x.copy(), disturbance, self.dt,
+                                 self.coupling_coordinates == "mass")
+            disc = DiscreteBlocks(Ad[None], Bd[None], cd[None], full, self.dt, "semi_implicit", applied)
+        else:
+            disc = self._coupled_compiled(data, full, x, u_start, disturbance, factorization)
         if disc is None:  # the NumPy path: what the kernel declines, and the errors it names
             lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
             c = lin.c
@@ -772,6 +809,11 @@ class OCPData:
     state_limits, full_limits : StateLimits or None
         The joint limits in the block layout, and on the full state (one block: the
         nonlinear and trajectory-linearized problems); ``None`` with ``limits="none"``.
+    chain_coupling : ChainCoupling or None
+        Under ``coupling_model="semi_implicit"``: the chain's parts of the applied
+        coupled model (:class:`~slmpc.problem.chain_coupling.ChainCoupling`).
+    r_diag : (nu,) array or None
+        ``R``'s diagonal, what that model's pass weighs the inputs with.
     """
 
     index: BlockIndex
@@ -795,6 +837,8 @@ class OCPData:
     no_force: tuple | None = None
     no_refs: np.ndarray | None = None
     force_scale: np.ndarray | None = None
+    chain_coupling: object = None
+    r_diag: np.ndarray | None = None
 
     @property
     def n_blocks(self) -> int:

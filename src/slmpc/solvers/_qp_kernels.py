@@ -26,6 +26,7 @@ import numpy as np
 from numba import njit
 
 from .._kernel_flags import FASTMATH
+from ..models._chain_pass import chain_adjoint_pass, chain_mass_blocks, chain_mass_direction
 
 #: Armijo constant of the projected line search
 ARMIJO = 1e-4
@@ -1656,7 +1657,51 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
         The final plan's coupled cost and states (updated along each step: both are
         affine, resp. quadratic, in the plan).
     """
-    ns, nu = B.shape
+    return _cooperate_core(A, B, c, _no_chain(), x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_warm, blocks, var,
+                           mask, iterations, stall, eps_abs, eps_rel, max_iter, T0, False)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def cooperate_chain(chain, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_warm, blocks, var, mask, iterations,
+                    stall, eps_abs, eps_rel, max_iter, mass):
+    """:func:`cooperate_model` on the planar chain's semi-implicit coupled model applied in
+    ``O(N)`` a step (``chain``: ``slmpc.models._chain_pass.chain_operator``'s tuple;
+    ``Q`` and ``R`` diagonal), never formed: each iteration ``O(H N)`` (and one product
+    with ``Q_f``, ``O(N)`` where it is diagonal). ``mass``: the joints step first in the
+    mass coordinates ``T0 = chol(D0)`` (torque level), on each joint's double-integrator
+    block (``chain_mass_blocks``, ``O(N)`` to make), as ``T0`` does in
+    :func:`cooperate_model`; the box best responses on ``blocks`` where the cut binds.
+    Same returns."""
+    nx = x0.shape[0]
+    return _cooperate_core(np.zeros((0, 0)), np.zeros((nx, 0)), np.zeros(0), chain, x0, x_ref, u_ref, Q, R, Q_f,
+                           seg, lo, hi, z0, z_warm, blocks, var, mask, iterations, stall, eps_abs, eps_rel, max_iter,
+                           np.zeros((0, 0)), mass)
+
+
+@njit(cache=True)
+def _no_chain():
+    """The ``chain`` of :func:`_cooperate_core` that holds none: it passes over the formed
+    model."""
+    return (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
+            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0,
+            np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+
+
+@njit(cache=True, inline="always")
+def _model_pass(A, AT, B, c, chain, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, U, X, grad, work, h):
+    """:func:`_adjoint_pass` on the formed model, or on the chain's applied one where
+    ``chain`` holds one (``chain_adjoint_pass``)."""
+    if chain[0].shape[0] > 0:
+        return chain_adjoint_pass(chain, x0, x_ref, u_ref, q_diag, Q_f, seg, U, X, grad, h)
+    return _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, U, X, grad, work, h)
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def _cooperate_core(A, B, c, chain, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_warm, blocks, var, mask,
+                    iterations, stall, eps_abs, eps_rel, max_iter, T0, chain_mass):
+    """:func:`cooperate_model`'s iterations, on the formed model or the chain's
+    (:func:`_model_pass`; ``chain_mass``: in its mass coordinates)."""
+    ns, nu = x0.shape[0], R.shape[0]
     H = seg.shape[0]
     n = lo.shape[0]
     S = n // nu
@@ -1664,28 +1709,32 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     boxed = blocks.shape[0] == J
     Pb, lob, hib = _joint_blocks(np.zeros((0, 0)), blocks if boxed else np.zeros((J, m, m)), lo, hi, var, mask)
     work = _response_workspace(m)
-    mass = T0.shape[0] == nu
-    if mass:
-        _, Lm, mass = mass_blocks(A, B, Q, R, Q_f, seg, T0, S)
-    else:
-        Lm = np.zeros((0, 0, 0))
-    dv, d2 = np.empty(S), np.empty(n)
-    Xd2, Pd2 = np.empty((H + 1, ns)), np.empty((S, nu))
     AT = np.ascontiguousarray(A.T)
+    # the chain's Q is diagonal (its OCP checked): its diagonal read, not an O(ns^2) scan
     diagonal = True
-    for a in range(ns):
+    for a in range(ns if chain[0].shape[0] == 0 else 0):
         for b in range(ns):
             diagonal = diagonal and (a == b or Q[a, b] == 0.0)
     q_diag = np.empty(ns if diagonal else 0)
     for a in range(q_diag.shape[0]):
         q_diag[a] = Q[a, a]
+    mass = T0.shape[0] == nu
+    if mass:
+        _, Lm, mass = mass_blocks(A, B, Q, R, Q_f, seg, T0, S)
+    elif chain_mass:
+        _, Lm, mass = chain_mass_blocks(chain, q_diag, Q_f, seg, S)
+    else:
+        Lm = np.zeros((0, 0, 0))
+    dv, d2, gv = np.empty(S), np.empty(n), np.empty(n if chain_mass else 0)
+    Xd2, Pd2 = np.empty((H + 1, ns)), np.empty((S, nu))
     pw = (np.empty(ns), np.empty(nu), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns))
     X, Xd = np.empty((H + 1, ns)), np.empty((H + 1, ns))
     g, Pd = np.empty((S, nu)), np.empty((S, nu))
     z, d = np.empty(n), np.empty(n)
     for i in range(n):
         z[i] = min(max(z0[i], lo[i]), hi[i])
-    cost = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, z.reshape((S, nu)), X, g, pw, 1.0)
+    cost = _model_pass(A, AT, B, c, chain, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, z.reshape((S, nu)), X, g, pw,
+                       1.0)
     started = 0
     usable = z_warm.shape[0] == n
     for i in range(z_warm.shape[0]):
@@ -1693,8 +1742,8 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     if usable:
         for i in range(n):
             d[i] = min(max(z_warm[i], lo[i]), hi[i])
-        warm_cost = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd,
-                                  pw, 1.0)
+        warm_cost = _model_pass(A, AT, B, c, chain, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd,
+                                Pd, pw, 1.0)
         if not (cost <= warm_cost):
             z, d, X, Xd, g, Pd, cost, started = d, z, Xd, X, Pd, g, warm_cost, 1
     gf, Pdf = g.reshape(n), Pd.reshape(n)
@@ -1705,8 +1754,11 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
     for _ in range(iterations):
         alpha, slope, curvature, cut = 0.0, 0.0, 0.0, True
         if mass:  # the joints' Newton steps in the mass coordinates, cut at the bounds
-            _mass_direction(T0, Lm, gf, S, dv, d2)
-            half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d2.reshape((S, nu)), Xd2,
+            if chain_mass:
+                chain_mass_direction(chain, Lm, gf, S, gv, dv, d2)
+            else:
+                _mass_direction(T0, Lm, gf, S, dv, d2)
+            half = _model_pass(A, AT, B, c, chain, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d2.reshape((S, nu)), Xd2,
                                  Pd2, pw, 0.0)
             curvature = 2.0 * half
             for i in range(n):
@@ -1721,7 +1773,7 @@ def cooperate_model(A, B, c, x0, x_ref, u_ref, Q, R, Q_f, seg, lo, hi, z0, z_war
         if use_box:
             status = max(status, _best_responses(Pb, lob, hib, gf, z, var, mask, d, work, eps_abs, eps_rel,
                                                  max_iter))
-            half = _adjoint_pass(A, AT, B, c, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd,
+            half = _model_pass(A, AT, B, c, chain, x0, x_ref, u_ref, Q, q_diag, R, Q_f, seg, d.reshape((S, nu)), Xd, Pd,
                                  pw, 0.0)
             curvature_b, slope_b = 2.0 * half, 0.0
             for i in range(n):

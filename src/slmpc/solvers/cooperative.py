@@ -29,7 +29,10 @@ coupled Hessian's own blocks, needs the coupled problem condensed (what a failed
 solve falls back to). The compiled solver never condenses the coupled problem: each
 iteration's gradient and curvature come from one adjoint pass over the coupled model
 (``O(H nx^2)``, ``_qp_kernels.cooperate_model``); :func:`cooperate` here, on the
-condensed ``P``, is its NumPy oracle.
+condensed ``P``, is its NumPy oracle. Under ``coupling_model="semi_implicit"`` the pass
+is over a planar chain's coupled model applied in ``O(N)`` a step
+(``_qp_kernels.cooperate_chain``, :mod:`slmpc.problem.chain_coupling`), and the mass
+coordinates' blocks are :func:`double_integrator_blocks`.
 """
 
 from __future__ import annotations
@@ -89,7 +92,8 @@ def full_plan(blocks: np.ndarray, n: int, targets: np.ndarray, sources: np.ndarr
 
 def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np.ndarray, z0: np.ndarray,
               var: np.ndarray, mask: np.ndarray, iterations: int, box_solver,
-              blocks: np.ndarray | None = None, coordinates: np.ndarray | None = None) -> CooperativeResult:
+              blocks: np.ndarray | None = None, coordinates: np.ndarray | None = None,
+              mass_blocks: np.ndarray | None = None) -> CooperativeResult:
     """Run ``iterations`` cooperative iterations from the plan ``z0``.
 
     Parameters
@@ -117,6 +121,10 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
         search cut where the plan meets a bound; where the cut binds, the box best
         responses' step too (not without ``blocks``), and the lower of the two
         (``_qp_kernels.cooperate_model`` compiled).
+    mass_blocks : (nu, S, S) array, optional
+        The joints' Hessians in ``v`` for those Newton steps; default the exact ones
+        (``T' P T``'s own blocks). :func:`double_integrator_blocks` gives those of
+        ``coupling_model="semi_implicit"`` (``_qp_kernels.cooperate_chain`` compiled).
     """
     z = np.clip(np.asarray(z0, dtype=float), lo, hi)
     J, m = var.shape
@@ -136,7 +144,7 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
     if coordinates is not None:
         T = np.kron(np.eye(m), np.asarray(coordinates, dtype=float))
         Pv = T.T @ P @ T
-        mass = [Pv[np.ix_(var[j], var[j])] for j in range(J)]
+        mass = [Pv[np.ix_(var[j], var[j])] for j in range(J)] if mass_blocks is None else list(mass_blocks)
     costs, steps = [cost(z)], []
     done = 0
     for _ in range(iterations):
@@ -178,3 +186,45 @@ def cooperate(P: np.ndarray, q: np.ndarray, const: float, lo: np.ndarray, hi: np
         if costs[-2] - costs[-1] <= _STALL * max(1.0, abs(costs[-2])):
             break
     return CooperativeResult(z, costs, steps, done)
+
+
+def double_integrator_blocks(T0: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, seg: np.ndarray,
+                             S: int, dt: float, friction: np.ndarray) -> np.ndarray:
+    """Each joint's Hessian in the mass coordinates ``v`` (``z = (I_S kron T0) v``) as its
+    own double integrator in ``p = T0' q``, formed densely: ``(nu, S, S)``, NumPy.
+
+    With ``T0 = chol(D0)`` the frozen chain without its Coriolis term is ``p'' = v - T0^-1
+    F_v T0^-T p'``; the block of joint ``j`` is its damped double integrator's (damping
+    ``c_j = (T0^-1 F_v T0^-T)_jj``, stepped semi-implicitly: ``p'+ = (p' + dt v) / (1 + dt
+    c_j)``, ``p+ = p + dt p'+``) under the ``(j, j)`` entries of ``T0^-1 Q T0^-T``
+    (positions, rates; ``Q_f``'s likewise, with its cross term) and of ``T0' R T0``, in
+    the cost's convention (``2 (sum_(0<k<H) e'Q e + e_H'Q_f
+    e_H) + 2 n_s`` times the input weight). The oracle of
+    ``slmpc.models._chain_pass.chain_mass_blocks``, which makes the same in ``O(N)``.
+    """
+    n = T0.shape[0]
+    H = seg.shape[0]
+    Ti = np.linalg.inv(T0)
+
+    def inner(W):
+        return np.diag(Ti @ W @ Ti.T)
+
+    wq, wv = inner(Q[:n, :n]), inner(Q[n:, n:])
+    fq, fqv, fv = inner(Q_f[:n, :n]), inner(Q_f[:n, n:]), inner(Q_f[n:, n:])
+    wr = np.diag(T0.T @ R @ T0)
+    damping = inner(np.diag(np.asarray(friction, dtype=float)))
+    steps = np.bincount(seg, minlength=S).astype(float)
+    out = np.empty((n, S, S))
+    for j in range(n):
+        Gp, Gv = np.zeros((H + 1, S)), np.zeros((H + 1, S))
+        for s in range(S):
+            pp = pv = 0.0
+            for k in range(H):
+                pv = (pv + dt * (seg[k] == s)) / (1.0 + dt * damping[j])
+                pp += dt * pv
+                Gp[k + 1, s], Gv[k + 1, s] = pp, pv
+        Kq, Kv = Gp[1:H].T @ Gp[1:H], Gv[1:H].T @ Gv[1:H]
+        gp, gv = Gp[H], Gv[H]
+        term = fq[j] * np.outer(gp, gp) + fqv[j] * (np.outer(gp, gv) + np.outer(gv, gp)) + fv[j] * np.outer(gv, gv)
+        out[j] = 2.0 * (wq[j] * Kq + wv[j] * Kv + term) + 2.0 * np.diag(steps) * wr[j]
+    return out

@@ -58,8 +58,9 @@ import numpy as np
 from .._validate import checked_keywords, positive_float, positive_int
 from ..errors import ArgumentTypeError, ShapeError, unknown_option
 from ..problem import LinearProblem, LTVProblem, segment_of_step
+from ..problem.chain_coupling import SemiImplicitStep
 from .base import Capabilities, SolveResult, Solver, Status
-from .cooperative import _STALL, CooperativeResult, block_variables, cooperate, full_plan
+from .cooperative import _STALL, CooperativeResult, block_variables, cooperate, double_integrator_blocks, full_plan
 
 BACKENDS = ("auto", "osqp", "batched", "daqp")
 #: OSQP's infinity; bounds beyond it are clipped
@@ -548,7 +549,9 @@ class QPSolver(Solver):
         coupled model's, ``info["coupling"]`` the costs and steps of the iterations."""
         full = problem.coupled
         m = full.model
-        coupled = (m.Ad, m.Bd, m.cd, full.x0, full.x_refs, full.u_refs, full.Q, full.R, full.Q_f, full.lo, full.hi)
+        # coupling_model="semi_implicit": the chain's model applied where the compiled path takes it
+        coupled = (m.Ad if m.applied is None or full.state_limits is not None else m.applied, m.Bd, m.cd, full.x0,
+                   full.x_refs, full.u_refs, full.Q, full.R, full.Q_f, full.lo, full.hi)
         return self._cooperate_on(coupled, problem.index, full.horizon, problem.segments, problem.iterations, frozen,
                                   t0, warm, full, problem.coordinates)
 
@@ -568,9 +571,15 @@ class QPSolver(Solver):
         condensed); otherwise on its condensed Hessian (``cooperate_blocks``, or
         :func:`~slmpc.solvers.cooperative.cooperate` in NumPy), the same iterates.
         ``coordinates``: the input coordinates of ``coupling_coordinates="mass"``
-        (:meth:`OCP.coordinates <slmpc.problem.ocp.OCP.coordinates>`), or ``None``."""
+        (:meth:`OCP.coordinates <slmpc.problem.ocp.OCP.coordinates>`), or ``None``.
+        Under ``coupling_model="semi_implicit"`` the direct step hands on the chain's
+        applied model (a :class:`~slmpc.problem.chain_coupling.SemiImplicitStep` for
+        ``Ad``): compiled, the iterations pass over it in ``O(N)`` a step
+        (``_qp_kernels.cooperate_chain``); otherwise over the same model formed."""
         Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, full_lo, full_hi = coupled
-        nu = Bd.shape[2]
+        applied = semi = isinstance(Ad, SemiImplicitStep)  # coupling_model="semi_implicit"
+        step_model = Ad
+        nu = R.shape[2]
         seg = segment_layout(horizon, S)[0]
         jit = self._use_jit() or full is None
         layout = self._coupled_layout
@@ -592,7 +601,23 @@ class QPSolver(Solver):
         shifted = None if warm is None else full_plan(warm, S * nu, layout[4], layout[5])
         cost = None
         mass = coordinates is not None
-        if jit and (blocks is not None or mass) and (full is None or full.state_limits is None):
+        if applied and not (jit and (blocks is not None or step_model.mass)):
+            # NumPy, or a failed frozen solve in the model's inputs: the same model formed
+            Ad, Bd, cd = step_model.matrices()
+            coordinates = step_model.coordinates()
+            mass = coordinates is not None
+            applied = False
+        if applied:  # the chain's model applied in O(N) a step, never formed (_chain_pass)
+            z, costs, steps, done, _, from_warm, cost, x_pred = _kernels().cooperate_chain(
+                step_model.chain, x0[0], x_refs[0], u_refs[0], Q[0], R[0], Q_f[0], seg, lo, hi, start,
+                _NO_PLAN if shifted is None else shifted, _NO_BLOCKS if blocks is None else blocks, var, mask,
+                iterations, _STALL, *eps, self.max_iter, step_model.mass)
+            mass = step_model.mass
+            run = CooperativeResult(z, costs[: done + 1].tolist(), steps[:done].tolist(), int(done))
+            started = "warm" if from_warm else started
+            U = z.reshape(S, nu)
+            cost = float(cost)
+        elif jit and (blocks is not None or mass) and (full is None or full.state_limits is None):
             # the kernel clips the warm plan and takes it only where it is finite
             z, costs, steps, done, _, from_warm, cost, x_pred = _kernels().cooperate_model(
                 Ad[0], Bd[0], cd[0], x0[0], x_refs[0], u_refs[0], Q[0], R[0], Q_f[0], seg, lo, hi, start,
@@ -625,7 +650,9 @@ class QPSolver(Solver):
                     return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
                 run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box, blocks,
-                                coordinates)
+                                coordinates, None if not (semi and mass) else double_integrator_blocks(
+                                    coordinates, Q[0], R[0], Q_f[0], seg, S, step_model.dt,
+                                    step_model.parts.arm.friction))
             U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
             if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
                 costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
@@ -635,7 +662,9 @@ class QPSolver(Solver):
         info = dict(frozen.info, coupling={"costs": run.costs, "steps": run.steps, "iterations": run.iterations,
                                            "frozen_block_cost": frozen.cost, "start": started,
                                            "joint_hessians": "frozen blocks" if blocks is not None else "coupled",
-                                           "coordinates": "mass" if mass else "input"})
+                                           "coordinates": "mass" if mass else "input",
+                                           "model": "semi_implicit" if semi else "fixed_state",
+                                           "applied": applied})
         return SolveResult(u=U, cost=cost, status=frozen.status,
                            message=f"{frozen.message}; {run.iterations} cooperative iteration(s), coupled cost "
                                    f"{run.costs[0]:.6g} -> {run.costs[-1]:.6g}",
