@@ -36,6 +36,11 @@ Sections:
   model applied in ``O(N)`` (``slmpc.models._chain_recursions``) against the formed
   step's dense product, N = 4 ... 64, the products an exact step takes that way, and
   the break-even N extrapolated.
+- ``semi_implicit``: ``coupling_model="semi_implicit"`` (the coupled model stepped
+  semi-implicitly and applied in ``O(N)``, :mod:`slmpc.problem.chain_coupling`) against
+  the formed Fixed-State model, N = 4 ... 256: one iteration, the iterations' set-up and
+  the whole control step (median and p99), under the inner PD in the model's inputs and
+  at torque level in the mass coordinates; ``convergence`` runs it on the 7-joint chains.
 
 ``--section NAME`` (repeatable) runs only those sections; they replace theirs in the
 results JSON (``slmpc.reporting.write_results``).
@@ -57,13 +62,23 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "coupled"
 ITERATIONS = (0, 1, 2, 3)
 
 
-def _mass_coordinates(model) -> bool:
-    """Whether iterated Coupled Torque can run in the model's mass coordinates."""
+def _takes(model, **options) -> bool:
+    """Whether iterated Coupled Torque takes ``options`` on ``model``."""
     try:
-        slmpc.problem.OCP.create(model, coupling_iterations=1, coupling_coordinates="mass")
+        slmpc.problem.OCP.create(model, coupling_iterations=1, **options)
     except slmpc.errors.ParameterError:
         return False
     return True
+
+
+def _mass_coordinates(model) -> bool:
+    """Whether iterated Coupled Torque can run in the model's mass coordinates."""
+    return _takes(model, coupling_coordinates="mass")
+
+
+def _semi_implicit(model) -> bool:
+    """Whether iterated Coupled Torque can take ``coupling_model="semi_implicit"``."""
+    return _takes(model, coupling_model="semi_implicit")
 
 
 def _controllers(model, ga: bool = False, **mpc):
@@ -76,6 +91,15 @@ def _controllers(model, ga: bool = False, **mpc):
         for k in (0, 2):
             out[f"CT-GA k={k}"] = dict(linearization="coupled_torque", coupling_iterations=k, solver="ga_numba",
                                        population=64, generations=20)
+    if _semi_implicit(model):  # the coupled model applied in O(N): planar chains
+        for k in ITERATIONS[1:]:
+            out[f"CT semi-implicit k={k}"] = dict(linearization="coupled_torque", coupling_iterations=k,
+                                                  solver="qp", coupling_model="semi_implicit")
+        if not getattr(model, "kp", np.zeros(1)).any():  # its mass coordinates: torque level
+            for k in ITERATIONS[1:]:
+                out[f"CT semi-implicit mass k={k}"] = dict(linearization="coupled_torque", coupling_iterations=k,
+                                                           solver="qp", coupling_model="semi_implicit",
+                                                           coupling_coordinates="mass")
     out["FS-QP"] = dict(linearization="fixed_state", solver="qp")
     out["Taylor-QP along the trajectory"] = dict(linearization="taylor", solver="qp", linearize_along="trajectory")
     out["Taylor-QP"] = dict(linearization="taylor", solver="qp")
@@ -465,7 +489,122 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-SECTIONS = ("convergence", "scaling", "conditioning", "matrix_free")
+def measure_semi_implicit(sizes=(4, 8, 16, 32, 64, 128, 256), repeats: int = 5, steps: int = 30) -> dict:
+    """``coupling_model="semi_implicit"`` against ``"fixed_state"`` on planar chains of N
+    joints (m 1, l 0.3, lc 0.15, inertia 0.01, friction 0.1; H 50, S 10, dt 0.01; from q =
+    -0.3, q' = 0.3 toward q = 0.2): under the inner PD (kp 20, kd 5) in the model's inputs,
+    and at torque level (``Q_f = Q``) in the mass coordinates, with bounds +-150 N m and
+    without.
+
+    Per configuration and model: ``per_iteration_ms`` (the compiled iterations, 5 less
+    1 over the iterations run, best of ``repeats``), ``setup_ms`` (what the iterations
+    need first: the formed model's exact discretization, and in the mass coordinates its
+    step response per joint, ``mass_blocks``; or the applied model's operator, ``O(N)``,
+    and its double-integrator blocks, ``chain_mass_blocks``), and the whole control step
+    with one iteration (``MPC.step`` from the same state, ``steps`` calls: median and
+    p99). Fits: exponents in N and ``a N + b N^2`` per iteration (N <= 64, the issue's
+    range, and all sizes)."""
+    from slmpc.models._chain_pass import chain_mass_blocks
+    from slmpc.solvers.cooperative import _STALL, block_variables
+    from slmpc.solvers.qp import _kernels, segment_layout
+
+    kernels = _kernels()
+    # at +-150 N m the bounds bind from N = 32 on (each iteration then adds the box best
+    # responses and their pass); without bounds every N does the same work an iteration
+    configs = {"inner PD, input coordinates": ("input", True, 0.0), "torque, mass coordinates": ("mass", False, 150.0),
+               "torque, mass coordinates, unbounded": ("mass", False, np.inf)}
+    out = {name: {} for name in configs}
+    for n in sizes:
+        arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
+        x = np.concatenate([np.full(n, -0.3), 0.3 * np.ones(n)])
+        goal = np.concatenate([np.full(n, 0.2), np.zeros(n)])
+        for name, (coordinates, pd, bound) in configs.items():
+            model = slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0) if pd else arm
+            bounds = {} if pd else {"u_min": -bound, "u_max": bound}
+            row = {}
+            for coupling in ("fixed_state", "semi_implicit"):
+                ctrl = slmpc.MPC(model, linearization="coupled_torque", solver="qp", dt=0.01, horizon=50, segments=10,
+                                 Q=[100.0] * n + [1.0] * n, R=0.01, coupling_iterations=1, coupling_model=coupling,
+                                 coupling_coordinates=coordinates, **bounds)
+                ocp, data = ctrl.ocp, ctrl.data
+                arrays = ocp.direct_step(data, x, goal)
+                frozen = ctrl.solver.solve_direct((*arrays[:7], None), data)
+                blocks = np.ascontiguousarray(frozen.info["block_hessians"])
+                coupled = arrays[7]
+                _, _, _, x0, x_refs, u_refs, Q, R, Q_f, lo1, hi1, T0 = coupled
+                S = ocp.segments
+                seg = segment_layout(ocp.horizon, S)[0]
+                lo, hi = np.tile(lo1[0], S), np.tile(hi1[0], S)
+                var, mask = block_variables(data.index, S, n)
+                z0 = np.ascontiguousarray(frozen.u.reshape(-1))
+                ref = (x0[0], x_refs[0], u_refs[0], Q[0], R[0], Q_f[0], seg, lo, hi, z0, np.zeros(0), blocks, var,
+                       mask)
+                if coupling == "semi_implicit":
+                    step = coupled[0]
+
+                    def iterate(k, step=step, ref=ref):
+                        return kernels.cooperate_chain(step.chain, *ref, k, _STALL, 1e-9, 1e-10, 200, step.mass)
+
+                    def setup(step=step, x0=x0, Q_f=Q_f, seg=seg, S=S, data=data, ocp=ocp):
+                        chain = data.chain_coupling.operator(x0[0], None, data.r_diag, ocp.dt)
+                        if step.mass:
+                            chain_mass_blocks(chain, np.diag(ocp.Q).copy(), Q_f[0], seg, S)
+                else:
+                    Ad, Bd, cd = coupled[:3]
+                    formed = (np.ascontiguousarray(Ad[0]), np.ascontiguousarray(Bd[0]), np.ascontiguousarray(cd[0]))
+                    T = np.zeros((0, 0)) if T0 is None else T0
+
+                    def iterate(k, formed=formed, ref=ref, T=T):
+                        return kernels.cooperate_model(*formed, *ref, k, _STALL, 1e-9, 1e-10, 200, T)
+
+                    factorization = ocp.model.factorized(x)  # the frozen step's: not the iterations' set-up
+                    u_goal = ctrl.goal_input(goal)
+
+                    def setup(ocp=ocp, data=data, formed=formed, Q=Q, R=R, Q_f=Q_f, seg=seg, T=T, S=S,
+                              factorization=factorization, u_goal=u_goal):
+                        ocp._coupled_compiled(data, data.coupled_index, x, u_goal, None, factorization)
+                        if T.shape[0]:
+                            kernels.mass_blocks(*formed[:2], Q[0], R[0], Q_f[0], seg, T, S)
+
+                runs = {}
+                for k in (1, 5):
+                    iterate(k)
+                    runs[k] = min((_timed(lambda k=k: iterate(k)), int(iterate(k)[3])) for _ in range(repeats))
+                done = max(runs[5][1] - runs[1][1], 1)
+                setup()
+                ctrl.reset()
+                times = []
+                for _ in range(steps):
+                    t0 = time.perf_counter()
+                    ctrl.step(x, goal)
+                    times.append(time.perf_counter() - t0)
+                times = 1e3 * np.asarray(times[2:])
+                row[coupling] = {"per_iteration_ms": 1e3 * max(runs[5][0] - runs[1][0], 0.0) / done,
+                                 "iterations_timed": done, "setup_ms": 1e3 * min(_timed(setup) for _ in range(repeats)),
+                                 "step_ms": float(np.median(times)), "step_p99_ms": float(np.percentile(times, 99))}
+            f, a = row["fixed_state"], row["semi_implicit"]
+            row["per_iteration_ratio"] = a["per_iteration_ms"] / f["per_iteration_ms"]
+            row["step_ratio"] = row["semi_implicit"]["step_ms"] / row["fixed_state"]["step_ms"]
+            out[name][n] = row
+    fits = {}
+    for name, per in out.items():
+        N = np.asarray(list(per), dtype=float)
+        fits[name] = {}
+        for coupling in ("fixed_state", "semi_implicit"):
+            for key in ("per_iteration_ms", "setup_ms", "step_ms"):
+                t = np.array([per[n][coupling][key] for n in per])
+                small = N <= 64
+                fits[name][f"{coupling}_{key}_exponent"] = float(np.polyfit(np.log(N), np.log(np.maximum(t, 1e-9)),
+                                                                           1)[0])
+                fits[name][f"{coupling}_{key}_exponent_to_64"] = float(np.polyfit(
+                    np.log(N[small]), np.log(np.maximum(t[small], 1e-9)), 1)[0])
+            t = [per[n][coupling]["per_iteration_ms"] for n in per]
+            fits[name][f"{coupling}_per_iteration_fit_to_64"] = _linear_quadratic(N[N <= 64], np.asarray(t)[N <= 64])
+            fits[name][f"{coupling}_per_iteration_fit"] = _linear_quadratic(N, t)
+    return {"sizes": out, "fits": fits}
+
+
+SECTIONS = ("convergence", "scaling", "conditioning", "matrix_free", "semi_implicit")
 
 
 def run(quick: bool = False, progress=None, sections=SECTIONS) -> dict:
@@ -476,7 +615,9 @@ def run(quick: bool = False, progress=None, sections=SECTIONS) -> dict:
     measure = {"convergence": lambda: measure_convergence(quick, progress),
                "scaling": lambda: measure_scaling((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
                "conditioning": lambda: measure_conditioning(quick),
-               "matrix_free": lambda: measure_matrix_free((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5)}
+               "matrix_free": lambda: measure_matrix_free((4, 8) if quick else (4, 8, 16, 32, 64), 2 if quick else 5),
+               "semi_implicit": lambda: measure_semi_implicit((4, 8) if quick else (4, 8, 16, 32, 64, 128, 256),
+                                                              2 if quick else 5, 6 if quick else 30)}
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         raise ValueError(f"sections has {unknown}, expected some of {list(SECTIONS)}")
@@ -532,6 +673,8 @@ def main(argv=None) -> dict:
         print_table(console, "The coupled model applied in O(N), not formed: one product, and an exact step's",
                     ("N", "matrix-free product [us]", "dense product [us]", "torque: products a step (time vs dense)",
                      "inner PD: products a step (time vs dense)"), free)
+    if "semi_implicit" in result:
+        _print_semi_implicit(console, result["semi_implicit"])
     if "conditioning" in result:
         _print_conditioning(console, result["conditioning"])
         console.print(f"wrote {plot_conditioning(result['conditioning'], args.out)}")
@@ -551,6 +694,31 @@ def _print_scaling(console, scaling: dict) -> None:
                 ("N", "frozen step [ms]", "per iteration [ms]", "mass: per iteration [ms]", "iterations' set-up [ms]",
                  "condensed set-up [ms]", "mass coordinates' set-up [ms]", "N^2 share of an iteration",
                  "mass: N^2 share"), scale)
+
+
+def _print_semi_implicit(console, semi: dict) -> None:
+    from slmpc.reporting import print_table
+
+    for name, per in semi["sizes"].items():
+        table = []
+        for n, r in per.items():
+            f, a = r["fixed_state"], r["semi_implicit"]
+            table.append([str(n), f"{f['per_iteration_ms']:.4f}", f"{a['per_iteration_ms']:.4f}",
+                          f"{r['per_iteration_ratio']:.2f}", f"{f['setup_ms']:.3f}", f"{a['setup_ms']:.3f}",
+                          f"{f['step_ms']:.3f} / {f['step_p99_ms']:.3f}",
+                          f"{a['step_ms']:.3f} / {a['step_p99_ms']:.3f}",
+                          f"{r['step_ratio']:.2f}"])
+        fit = semi["fits"][name]
+        table.append(["exponent (N <= 64)"] + [f"{fit[f'{c}_per_iteration_ms_exponent_to_64']:.2f}"
+                                               for c in ("fixed_state", "semi_implicit")]
+                     + ["", f"{fit['fixed_state_setup_ms_exponent_to_64']:.2f}",
+                        f"{fit['semi_implicit_setup_ms_exponent_to_64']:.2f}",
+                        f"{fit['fixed_state_step_ms_exponent_to_64']:.2f}",
+                        f"{fit['semi_implicit_step_ms_exponent_to_64']:.2f}", ""])
+        print_table(console, f"coupling_model: formed Fixed State against semi-implicit applied in O(N) ({name})",
+                    ("N", "formed: per iteration [ms]", "applied: per iteration [ms]", "ratio", "formed: set-up [ms]",
+                     "applied: set-up [ms]", "formed: step, k = 1 [ms] (median / p99)",
+                     "applied: step [ms] (median / p99)", "step ratio"), table)
 
 
 def _print_conditioning(console, conditioning: dict) -> None:
