@@ -30,3 +30,17 @@ def test_the_plain_jacobi_rates_join_the_section(tmp_path):
     body = prose_coupling({"arm": _runs(0.5, 0.01)}, tmp_path / "f.png", jacobi)[0]
     assert "Why the iterations are cooperative" in body and "| 7-joint chain, torque | 1.32" in body
     assert "Why the iterations are cooperative" not in prose_coupling({"arm": _runs(0.5, 0.01)}, tmp_path / "f.png")[0]
+
+
+def test_the_reason_names_where_the_iterations_are_linear_in_n(tmp_path):
+    """Arms reached by the iterations on the coupled model applied in O(N) are named as
+    such; the others, reached only on the formed model, as growing faster than N."""
+    chain = {**_runs(0.5, 0.01), "CT semi-implicit k=3": {"final_error": 0.008, "cost_vs_taylor": 1.03}}
+    soft = _runs(0.5, 0.01)
+    body, verdict, reason = prose_coupling({"chain": chain, "soft": soft}, tmp_path / "f.png")
+    assert verdict == "partly"
+    assert 'on "chain" also with iterations linear in N' in reason
+    assert 'on "soft" only with iterations on the formed model' in reason
+    assert "| chain | CT semi-implicit k=3 |" in body
+    failed = {**_runs(0.5, 0.01), "CT semi-implicit k=3": {"final_error": 0.5, "cost_vs_taylor": 3.0}}
+    assert "linear in N (" not in prose_coupling({"chain": failed}, tmp_path / "f.png")[2]

@@ -9,7 +9,9 @@ section closes the loop on three arms where that shows, the 7-joint chain under 
 inner PD and at torque level and the King-Louie-like soft arm, with the thesis's frozen
 coupling (``k = 0``), with ``k`` cooperative iterations (:mod:`slmpc.solvers.cooperative`)
 and, where the arm has them, with one iteration a step in the mass coordinates
-(``coupling_coordinates="mass"``), the exact QP throughout, against Taylor-QP.
+(``coupling_coordinates="mass"``), and on the planar chains on the coupled model applied
+in ``O(N)`` (``coupling_model="semi_implicit"``: three iterations in the model's inputs,
+one in the mass coordinates at torque level), the exact QP throughout, against Taylor-QP.
 
 Layers: :func:`measure_coupling` (runs), :func:`measure_jacobi` (the plain Jacobi
 iteration's rate at each start), :func:`plot_coupling` (figure),
@@ -53,17 +55,26 @@ def _tasks(quick: bool):
 
 #: the iterated form in mass coordinates (one iteration a step), where the model has them
 MASS = "CT mass k=1"
+#: the iterations on the coupled model applied in O(N) (planar chains): label -> options
+SEMI = {"CT semi-implicit k=3": dict(coupling_iterations=3, coupling_model="semi_implicit"),
+        "CT semi-implicit mass k=1": dict(coupling_iterations=1, coupling_model="semi_implicit",
+                                          coupling_coordinates="mass")}
 
 
-def _has_mass_coordinates(model) -> bool:
+def _takes(model, **options) -> bool:
+    """Whether iterated Coupled Torque takes ``options`` (at least one iteration) on ``model``."""
     from ..errors import ParameterError
     from ..problem import OCP
 
     try:
-        OCP.create(model, coupling_iterations=1, coupling_coordinates="mass")
+        OCP.create(model, **{"coupling_iterations": 1, **options})
     except ParameterError:
         return False
     return True
+
+
+def _has_mass_coordinates(model) -> bool:
+    return _takes(model, coupling_coordinates="mass")
 
 
 def measure_coupling(quick: bool = False, progress=None) -> dict:
@@ -74,7 +85,7 @@ def measure_coupling(quick: bool = False, progress=None) -> dict:
     progress = progress or NO_PROGRESS
     tasks = _tasks(quick)
     out = {}
-    with progress.task("Coupled Torque: frozen vs iterated", len(tasks) * (len(ITERATIONS) + 2)):
+    with progress.task("Coupled Torque: frozen vs iterated", len(tasks) * (len(ITERATIONS) + 4)):
         for name, (model, q0, qg, opts, duration) in tasks.items():
             x0, goal = model.goal_state(q0), model.goal_state(qg)
             runs = {}
@@ -83,6 +94,9 @@ def measure_coupling(quick: bool = False, progress=None) -> dict:
             if _has_mass_coordinates(model):
                 controllers[MASS] = dict(linearization="coupled_torque", coupling_iterations=1,
                                          coupling_coordinates="mass")
+            for label, semi in SEMI.items():
+                if _takes(model, **semi):
+                    controllers[label] = dict(linearization="coupled_torque", **semi)
             controllers["Taylor-QP"] = dict(linearization="taylor")
             for label, lin in controllers.items():
                 res = simulate(model, MPC(model, solver="qp", **lin, **opts), x0, goal, duration)
@@ -140,6 +154,7 @@ def prose_coupling(data: dict, path, jacobi: dict | None = None) -> tuple[str, s
         return label in data[name] and data[name][label]["final_error"] < REACHED
 
     own = [n for n in frozen_fails if any(reached(n, f"CT k={k}") for k in ITERATIONS[1:])]
+    linear = [n for n in frozen_fails if any(reached(n, label) for label in SEMI)]
     mass = [n for n in frozen_fails if reached(n, MASS) and n not in own]
     iterated_holds = [n for n in frozen_fails if n in own or n in mass]
     body = f"""Coupled Torque (eq. 4.4) solves each joint apart with its coupling to the others frozen at
@@ -150,8 +165,9 @@ closed loops below use the exact QP throughout: the thesis's frozen coupling (`k
 `k` cooperative iterations (each joint's best response to the whole coupled cost, solved
 apart, then the best convex step: `coupling_iterations=k`), the same with one iteration a
 step in the mass coordinates where the arm has them (`coupling_coordinates="mass"`: the
-joints stepped in the torques whose mass matrix is the identity), and Taylor-QP as
-reference.
+joints stepped in the torques whose mass matrix is the identity), on the planar chains the
+same iterations on the coupled model stepped semi-implicitly and applied in `O(N)` a step
+(`coupling_model="semi_implicit"`), and Taylor-QP as reference.
 
 {table}
 
@@ -172,20 +188,27 @@ best fixed relaxation too; `slmpc.analysis.jacobi`):
 {rates}
 
 The cooperative iterations give each joint the whole coupled cost instead. That takes a
-pass over the dense coupled model, `O(H N^2)` an iteration.
-`benchmarks/bench_coupled.py --section matrix_free` measures the alternative: the model
-applied in `O(N)` without being formed. On planar chains up to N = 64 the exact step
-taken that way is slower than the dense pass.
+pass over the coupled model: over the dense formed one, `O(H N^2)` an iteration. Applied
+in `O(N)` without being formed, the *exact* step is slower than that dense pass on planar
+chains up to N = 64 (`benchmarks/bench_coupled.py --section matrix_free`); stepped
+semi-implicitly instead (`coupling_model="semi_implicit"`, the rows above), each
+iteration is `O(H N)`, linear in N, and breaks even with the dense pass near N = 64
+(`--section semi_implicit`).
 """
     if frozen_fails and iterated_holds == frozen_fails:
         verdict = "partly"
         forms = [f"in the model's inputs (k <= {ITERATIONS[-1]}) on {_names(own)}"] if own else []
         if mass:
             forms.append(f"only in mass coordinates (k = 1) on {_names(mass)}")
+        others = [n for n in frozen_fails if n not in linear]
+        scaling = (f"on {_names(linear)} also with iterations linear in N (coupling_model='semi_implicit', the "
+                   "coupled model applied in O(N)); " if linear else "")
         reason = (f"frozen Coupled Torque loses the goal on {_names(frozen_fails)}; iterated Coupled Torque "
-                  f"reaches it on every one ({'; '.join(forms)}), the joints still solved apart; but the "
-                  "iterations cost more than linear in N (benchmarks/bench_coupled.py), so the scaling claim holds "
-                  "only in part")
+                  f"reaches it on every one ({'; '.join(forms)}), the joints still solved apart, {scaling}"
+                  + (f"on {_names(others)} only with iterations on the formed model, whose cost grows faster than N; "
+                     if others else "")
+                  + "the frozen step's own linearization forms the dense model every step "
+                  "(benchmarks/bench_coupled.py), so the scaling claim holds only in part")
     elif not frozen_fails:
         verdict, reason = "reproduced", "frozen Coupled Torque reaches the goal on every arm checked"
     else:
