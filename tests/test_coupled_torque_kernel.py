@@ -85,13 +85,17 @@ def _check(model, rng, discretization, disturbance=False, draws=3, linearization
         x_s, lin_s, Ad_s, Bd_s, cd_s = data.step_model
         assert np.array_equal(x_s, x) and isinstance(lin_s, type(lin)) and lin_s.index is data.index
         assert lin_s.method == linearization and (lin_s.nx, lin_s.nu) == (model.nx, model.nu)
-        np.testing.assert_array_equal(lin_s.A, lin.A)
-        np.testing.assert_array_equal(lin_s.B, lin.B)
+        if data.chain_blocks is None:  # the same arithmetic as the reference
+            np.testing.assert_array_equal(lin_s.A, lin.A)
+            np.testing.assert_array_equal(lin_s.B, lin.B)
+        else:  # a planar chain's blocks by O(N) recursions: the same to rounding
+            _close(lin_s.A, lin.A)
+            _close(lin_s.B, lin.B)
         _close(lin_s.c, lin.c)
         np.testing.assert_array_equal(lin_s.x_start, x)
         np.testing.assert_array_equal(lin_s.u_start, u)
         assert Ad_s is disc.Ad and Bd_s is disc.Bd and cd_s is disc.cd
-        if linearization == "taylor":  # no factorization of the model was made
+        if linearization == "taylor" or data.chain_blocks is not None:  # no factorization of the model was made
             assert data.factorization is None
             continue
         assert np.array_equal(data.factorization[0], x)

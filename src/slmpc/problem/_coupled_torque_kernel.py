@@ -25,6 +25,7 @@ from numba import njit
 from ..discretization import BLOCK_FORM_SIZE
 from ..discretization._block_expm import PADE13, zoh_augmented
 from ..discretization._expm import _PADE6, _expm_one
+from ..models._chain_ct import chain_coupled_torque_blocks
 
 #: status codes of :func:`coupled_torque_step`
 OK, NON_FINITE_START, NON_FINITE_LINEARIZATION, NON_FINITE_DISCRETIZATION = 0, 1, 2, 3
@@ -145,6 +146,24 @@ def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method,
                     finite = False
     if not finite:
         return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_LINEARIZATION
+    cbx = np.zeros((J, ns))  # what is discretized: cb + extra (zero in padding)
+    for j in range(J):
+        for a in range(ns):
+            r = states[j, a]
+            if r >= 0:
+                cbx[j, a] = cb[j, a] + extra[r]
+    status = discretize_blocks(Ab, Bb, cbx, states, dt, method, coef, coef13, Ad, Bd, cd)
+    return Ab, Bb, cb, Ad, Bd, cd, status
+
+
+@njit(cache=True)
+def discretize_blocks(Ab, Bb, cbx, states, dt, method, coef, coef13, Ad, Bd, cd):
+    """Each block ``x' = Ab x + Bb u + cbx`` discretized over ``dt`` into ``Ad``, ``Bd``,
+    ``cd`` (as :func:`slmpc.discretization.zoh` or ``euler`` on the stacked blocks;
+    padded states, ``states < 0``, stay zero); returns ``OK`` or
+    ``NON_FINITE_DISCRETIZATION``. Arguments as :func:`coupled_torque_step`'s."""
+    J, ns = states.shape
+    nb = Bb.shape[2]
     if method == 1:
         for j in range(J):
             for a in range(ns):
@@ -153,7 +172,7 @@ def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method,
                 for b in range(nb):
                     Bd[j, a, b] = dt * Bb[j, a, b]
                 r = states[j, a]
-                cd[j, a] = dt * (cb[j, a] + extra[r]) if r >= 0 else 0.0
+                cd[j, a] = dt * cbx[j, a] if r >= 0 else 0.0
     elif ns >= BLOCK_FORM_SIZE:  # by the blocks of the augmented matrix, as zoh does
         Ablk = np.zeros((ns, ns))
         G = np.zeros((ns, nb + 1))
@@ -165,7 +184,7 @@ def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method,
                     Ablk[a, b] = Ab[j, a, b] if r >= 0 else 0.0
                 for b in range(nb):
                     G[a, b] = Bb[j, a, b] if r >= 0 else 0.0
-                G[a, nb] = cb[j, a] + extra[r] if r >= 0 else 0.0
+                G[a, nb] = cbx[j, a] if r >= 0 else 0.0
             zoh_augmented(Ablk, G, dt, coef13, out)  # NaN where non-finite: caught below
             for a in range(ns):
                 for b in range(ns):
@@ -188,11 +207,11 @@ def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method,
                     M[a, b] = Ab[j, a, b] * dt
                 for b in range(nb):
                     M[a, ns + b] = Bb[j, a, b] * dt
-                M[a, m - 1] = (cb[j, a] + extra[r]) * dt
+                M[a, m - 1] = cbx[j, a] * dt
             for a in range(m):
                 for b in range(m):
                     if not np.isfinite(M[a, b]):
-                        return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+                        return NON_FINITE_DISCRETIZATION
             _expm_one(M, E, P, T, N, D, coef)
             for a in range(ns):
                 for b in range(ns):
@@ -203,11 +222,41 @@ def coupled_torque_step(A, B, c, x, u, extra, force, states, inputs, dt, method,
     for j in range(J):
         for a in range(ns):
             if not np.isfinite(cd[j, a]):
-                return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+                return NON_FINITE_DISCRETIZATION
             for b in range(ns):
                 if not np.isfinite(Ad[j, a, b]):
-                    return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
+                    return NON_FINITE_DISCRETIZATION
             for b in range(nb):
                 if not np.isfinite(Bd[j, a, b]):
-                    return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_DISCRETIZATION
-    return Ab, Bb, cb, Ad, Bd, cd, OK
+                    return NON_FINITE_DISCRETIZATION
+    return OK
+
+
+@njit(cache=True)
+def chain_coupled_torque_step(l, f, kappa, friction, mu, gravity, kp, kd, gain, compensated, x, u, force, states,
+                              dt, method, coef, coef13):
+    """:func:`coupled_torque_step` on a planar chain without its dense model: the blocks
+    in ``O(N)`` (``slmpc.models._chain_ct.chain_coupled_torque_blocks``) and
+    :func:`discretize_blocks`; the same returns (the same blocks to rounding), the status
+    ``NON_FINITE_LINEARIZATION`` also where ``D`` is not positive definite. ``states``:
+    the one-joint blocks ``(q_j, q'_j)``."""
+    n = x.shape[0] // 2
+    Ab, Bb, cb, extra, ok = chain_coupled_torque_blocks(l, f, kappa, friction, mu, gravity, kp, kd, gain,
+                                                        compensated, x, u, force)
+    Ad, Bd, cd = np.zeros((n, 2, 2)), np.zeros((n, 2, 1)), np.zeros((n, 2))
+    for i in range(x.shape[0]):
+        ok = ok and np.isfinite(x[i])
+    for i in range(n):
+        ok = ok and np.isfinite(u[i])
+    if not ok:
+        return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_LINEARIZATION
+    cbx = np.empty((n, 2))
+    for j in range(n):
+        for a in range(2):
+            cbx[j, a] = cb[j, a] + extra[j, a]
+            ok = ok and np.isfinite(cbx[j, a]) and np.isfinite(Ab[j, a, 0]) and np.isfinite(Ab[j, a, 1]) \
+                and np.isfinite(Bb[j, a, 0])
+    if not ok:
+        return Ab, Bb, cb, Ad, Bd, cd, NON_FINITE_LINEARIZATION
+    status = discretize_blocks(Ab, Bb, cbx, states, dt, method, coef, coef13, Ad, Bd, cd)
+    return Ab, Bb, cb, Ad, Bd, cd, status

@@ -34,9 +34,9 @@ from ..linearization import LINEARIZATIONS
 from ..limits import check_ocp
 from ..linearization.blocks import AffineBlocks, BlockIndex, full_block, partition_blocks
 from ..models.base import Model
-from ._coupled_torque_kernel import METHODS, OK, PADE6, PADE13, coupled_torque_step
+from ._coupled_torque_kernel import METHODS, OK, PADE6, PADE13, chain_coupled_torque_step, coupled_torque_step
 from ._target_kernel import offset_target
-from .chain_coupling import SemiImplicitStep, check_coupling_model
+from .chain_coupling import ChainCoupling, SemiImplicitStep, check_coupling_model
 from .limits import StateLimits, joint_limits, state_bounds
 from .step import LinearProblem, NonlinearProblem, segment_of_step, shift_matrix
 
@@ -256,6 +256,10 @@ class OCP:
             arr.flags.writeable = False
         data = OCPData(index=index, shift=shift_matrix(self.horizon, self.segments), **blocks)
         data.no_force = (np.zeros(model.nx), np.zeros(0))
+        if self.linearization == "coupled_torque" and \
+                (not self.coupling_iterations or self.coupling_model == "semi_implicit"):
+            # a planar chain's blocks in O(N) (nothing downstream needs the dense model)
+            data.chain_blocks = ChainCoupling.of(model) if _joint_blocks(index, model) else None
         if self.coupling_model == "semi_implicit":
             data.chain_coupling = check_coupling_model(model, self.coupling_model, self.coupling_iterations,
                                                        self.coupling_coordinates, self.Q, self.R)
@@ -575,7 +579,6 @@ class OCP:
                  Q_f=None) -> LinearProblem:
         """The step on the full Fixed-State model (one block), from the factorization the
         Coupled-Torque transcription just made."""
-        _, factorization = data.factorization
         full = data.coupled_index
         if full is None:
             full = data.coupled_index = full_block(self.model.nx, self.model.nu)
@@ -590,6 +593,7 @@ class OCP:
                                  self.coupling_coordinates == "mass")
             disc = DiscreteBlocks(Ad[None], Bd[None], cd[None], full, self.dt, "semi_implicit", applied)
         else:
+            _, factorization = data.factorization
             disc = self._coupled_compiled(data, full, x, u_start, disturbance, factorization)
         if disc is None:  # the NumPy path: what the kernel declines, and the errors it names
             lin = LINEARIZATIONS["fixed_state"](self.model, x, u_start, factorization=factorization)
@@ -687,6 +691,11 @@ class OCP:
         nx, nu = model.nx, model.nu
         if method is None or not _float_vector(x, nx) or not _float_vector(u_start, nu):
             return None, None
+        if data.chain_blocks is not None:
+            blocks = self._chain_step_kernel(data, x, u_start, disturbance, method)
+            if blocks is not None:
+                data.factorization = None  # never formed: an estimator makes its own
+                return blocks, None
         taylor = self.linearization == "taylor"
         if taylor:
             terms = model.taylor_terms(x, u_start)
@@ -717,6 +726,26 @@ class OCP:
             return None, factorization
         data.factorization = None if factorization is None else (x, factorization)
         return blocks, factorization
+
+    def _chain_step_kernel(self, data: OCPData, x, u_start, disturbance, method):
+        """Coupled Torque's ``(Ab, Bb, cb, Ad, Bd, cd)`` of a planar chain in ``O(N)``
+        (``slmpc.models._chain_ct``: ``diag(D^-1)``, ``diag(D^-1 C)`` and the model's
+        right-hand side by recursions, the dense model never formed), the same blocks as
+        :func:`coupled_torque_step` on the chain's factorization to rounding; ``None``
+        where the dense path must decide (a disturbance without the force scale, ``D``
+        not positive definite, a non-finite value: its errors name the stage)."""
+        parts = data.chain_blocks
+        force = data.no_force[1]
+        if disturbance is not None:
+            scale = data.force_scale
+            if scale is None or not _float_vector(disturbance, scale.shape[0]):
+                return None
+            force = scale * disturbance
+        arm = parts.arm
+        *blocks, status = chain_coupled_torque_step(*parts.generators, arm.friction, arm._mu, arm.g, parts.kp,
+                                                    parts.kd, parts.gain, parts.compensated, x, u_start, force,
+                                                    data.index.states, self.dt, method, PADE6, PADE13)
+        return blocks if status == OK else None
 
     def _force(self, data: OCPData, x, disturbance, factorization):
         """The step kernel's ``(extra, force)`` for a ``disturbance``: none, ``force = s d``
@@ -814,6 +843,10 @@ class OCPData:
         coupled model (:class:`~slmpc.problem.chain_coupling.ChainCoupling`).
     r_diag : (nu,) array or None
         ``R``'s diagonal, what that model's pass weighs the inputs with.
+    chain_blocks : ChainCoupling or None
+        Under Coupled Torque on a planar chain, where nothing downstream needs the dense
+        model (no iterations, or ``coupling_model="semi_implicit"``): the chain's parts,
+        from which each step's blocks come in ``O(N)`` (``OCP._chain_step_kernel``).
     """
 
     index: BlockIndex
@@ -839,6 +872,7 @@ class OCPData:
     force_scale: np.ndarray | None = None
     chain_coupling: object = None
     r_diag: np.ndarray | None = None
+    chain_blocks: object = None
 
     @property
     def n_blocks(self) -> int:
@@ -868,6 +902,15 @@ def _check_coordinates(model: Model, coordinates, iterations: int) -> None:
     if T is None or np.shape(T) != (model.nu, model.nu):
         raise ParameterError(f"coupling_coordinates='mass' needs the model's input_coordinates; model "
                              f"{model.name!r} declares none (rigid arms and the inner PD do)")
+
+
+def _joint_blocks(index: BlockIndex, model: Model) -> bool:
+    """Whether ``index`` is one block per joint, ``(q_j, q'_j)`` and input ``j`` (what the
+    chain's ``O(N)`` blocks give)."""
+    n = model.nu
+    return model.nx == 2 * n and index.states.shape == (n, 2) and index.inputs.shape == (n, 1) and \
+        np.array_equal(index.states[:, 0], np.arange(n)) and np.array_equal(index.states[:, 1], n + np.arange(n)) \
+        and np.array_equal(index.inputs[:, 0], np.arange(n))
 
 
 def _float_vector(v, n: int) -> bool:
