@@ -1,16 +1,19 @@
 """How the whole QP control step grows with the number of joints (Theorems 5.1-5.2).
 
-Planar chains of ``N = 4 ... 64`` links (m 1, l 0.3, lc 0.15, inertia 0.01, friction
+Planar chains of ``N = 4 ... 256`` links (m 1, l 0.3, lc 0.15, inertia 0.01, friction
 0.1) under the low-gain inner PD (kp 20, kd 5), H 50, S 10, dt 0.01, QP solver. For
 each N and linearization, a short closed loop from ``q = -0.3`` towards ``0.2`` rad;
 the whole ``MPC.step`` (what a user waits for) is timed after a warm-up, alternating the
-linearizations step by step so the machine's load falls on both alike. The exponent is
-the least-squares slope of ``log(median step)`` against ``log N``: the thesis's flop
-counts predict 1 for Coupled Torque (the joints apart) and 2 for Fixed State (the
-product with the full model's matrices; its QP grows faster still, so on large N the
-measured slope is above 2).
+linearizations step by step so the machine's load falls on all alike. The exponent is
+the least-squares slope of ``log(median step)`` against ``log N`` (over every size, and
+over N <= 64): the thesis's flop counts predict 1 for Coupled Torque (the joints apart)
+and 2 for Fixed State (the product with the full model's matrices; its QP grows faster
+still, so on large N the measured slope is above 2). ``coupled_torque`` takes a planar
+chain's blocks by ``O(N)`` recursions (``slmpc.models._chain_ct``);
+``coupled_torque_dense`` is the same step from the chain's dense factorization (what every
+other arm takes, ``O(N^3)`` to form), beside it as the peer.
 
-    python benchmarks/bench_step_scaling.py [--sizes 4 8 16 32 64] [--steps 40]
+    python benchmarks/bench_step_scaling.py [--sizes 4 8 16 32 64 128 256] [--steps 40]
 """
 
 from __future__ import annotations
@@ -24,8 +27,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "step_scaling.json"
-SIZES = (4, 8, 16, 32, 64)
-LINEARIZATIONS = ("coupled_torque", "fixed_state")
+SIZES = (4, 8, 16, 32, 64, 128, 256)
+LINEARIZATIONS = ("coupled_torque", "coupled_torque_dense", "fixed_state")
 WARMUP = 5
 
 
@@ -34,8 +37,11 @@ def _controller(n: int, linearization: str):
 
     arm = slmpc.robots.planar_chain(n, m=1.0, l=0.3, lc=0.15, inertia=0.01, friction=0.1)
     model = slmpc.robots.inner_pd(arm, kp=20.0, kd=5.0)
-    ctrl = slmpc.MPC(model, linearization=linearization, solver="qp", dt=0.01, horizon=50, segments=10,
-                     Q=[100.0] * n + [1.0] * n, R=0.01)
+    dense = linearization == "coupled_torque_dense"
+    ctrl = slmpc.MPC(model, linearization="coupled_torque" if dense else linearization, solver="qp", dt=0.01,
+                     horizon=50, segments=10, Q=[100.0] * n + [1.0] * n, R=0.01)
+    if dense:
+        ctrl.data.chain_blocks = None  # the blocks from the dense factorization
     return model, ctrl
 
 
@@ -62,10 +68,15 @@ def measure(sizes=SIZES, steps: int = 40, progress=None) -> dict:
                 progress.advance()
         out[n] = {lin: {"median": float(np.median(r[4])), "p99": float(np.percentile(r[4], 99)),
                         "fallbacks": int(r[0].fallbacks)} for lin, r in runs.items()}
-    logs = np.log(np.asarray(list(out), dtype=float))
-    exponents = {lin: float(np.polyfit(logs, np.log([out[n][lin]["median"] for n in out]), 1)[0])
-                 for lin in LINEARIZATIONS}
-    return {"sizes": list(out), "steps": steps, "results": out, "exponents": exponents}
+    N = np.asarray(list(out), dtype=float)
+
+    def slope(lin, keep):
+        return float(np.polyfit(np.log(N[keep]), np.log([out[n][lin]["median"] for n in out])[keep], 1)[0])
+
+    exponents = {lin: slope(lin, N > 0) for lin in LINEARIZATIONS}
+    small = N <= 64
+    return {"sizes": list(out), "steps": steps, "results": out, "exponents": exponents,
+            "exponents_to_64": {lin: slope(lin, small) for lin in LINEARIZATIONS} if small.sum() >= 2 else {}}
 
 
 def main(argv=None) -> dict:
@@ -90,7 +101,10 @@ def main(argv=None) -> dict:
     rows = [[str(n)] + [f"{r[lin]['median']:.3f} / {r[lin]['p99']:.3f}" for lin in LINEARIZATIONS]
             for n, r in result["results"].items()]
     rows.append(["exponent"] + [f"{result['exponents'][lin]:.2f}" for lin in LINEARIZATIONS])
-    print_table(Console(), "Whole QP step against N (median / p99 ms)", ("N", "Coupled Torque", "Fixed State"), rows)
+    if result["exponents_to_64"]:
+        rows.append(["exponent, N <= 64"] + [f"{result['exponents_to_64'][lin]:.2f}" for lin in LINEARIZATIONS])
+    print_table(Console(), "Whole QP step against N (median / p99 ms)",
+                ("N", "Coupled Torque (O(N) blocks)", "Coupled Torque (dense blocks)", "Fixed State"), rows)
     print(f"wrote {args.out}")
     return result
 
