@@ -193,7 +193,9 @@ in `O(N)` without being formed, the *exact* step is slower than that dense pass 
 chains up to N = 64 (`benchmarks/bench_coupled.py --section matrix_free`); stepped
 semi-implicitly instead (`coupling_model="semi_implicit"`, the rows above), each
 iteration is `O(H N)`, linear in N, and breaks even with the dense pass near N = 64
-(`--section semi_implicit`).
+(`--section semi_implicit`). On a planar chain the frozen step's own blocks come in
+`O(N)` too (`diag(D^-1)`, `diag(D^-1 C)` by recursions), so the whole step is linear in N
+there (`benchmarks/bench_step_scaling.py`).
 """
     if frozen_fails and iterated_holds == frozen_fails:
         verdict = "partly"
@@ -207,8 +209,8 @@ iteration is `O(H N)`, linear in N, and breaks even with the dense pass near N =
                   f"reaches it on every one ({'; '.join(forms)}), the joints still solved apart, {scaling}"
                   + (f"on {_names(others)} only with iterations on the formed model, whose cost grows faster than N; "
                      if others else "")
-                  + "the frozen step's own linearization forms the dense model every step "
-                  "(benchmarks/bench_coupled.py), so the scaling claim holds only in part")
+                  + "but the thesis's frozen form, as written, holds on none of them (benchmarks/bench_coupled.py), "
+                  "so the claim holds only in part")
     elif not frozen_fails:
         verdict, reason = "reproduced", "frozen Coupled Torque reaches the goal on every arm checked"
     else:
