@@ -19,7 +19,9 @@ products that matter:
 
 These are what a pass over the coupled Fixed-State model would need to apply it without
 forming it; ``slmpc.bench.coupled`` times one such product against the formed model's
-dense one. The sweeps are inlined into their callers (``inline="always"``) and make no
+dense one. The semi-implicit step that such a pass takes (``coupling_model="semi_implicit"``)
+is :mod:`slmpc.models._chain_pass`; Coupled Torque's own blocks in ``O(N)`` are
+:mod:`slmpc.models._chain_ct`. The sweeps are inlined into their callers (``inline="always"``) and make no
 views: called apart, or slicing, each array's reference count costs more than a short
 chain's sweep. The dense matrices of :class:`~slmpc.models.rigid.PlanarChain` are the tests'
 oracle.
