@@ -27,7 +27,8 @@ absolute-angle products):
 - Adding a diagonal keeps that structure, and the Cholesky factor of such a matrix is
   semiseparable too (``Lc[a, b] = u_a' h_b`` below the diagonal, one recursion over a
   ``3 x 3`` running sum: :func:`step_factor`); a solve is two sweeps.
-- ``C0 v`` and ``C0' v``: four sweeps each.
+- ``(D0 - dt C0) v`` and ``(D0 - dt C0') v``: two sweeps each in absolute angles, the
+  mass matrix's and the Coriolis term's running sums merged (:func:`_explicit_apply`).
 
 :func:`chain_adjoint_pass` is :func:`slmpc.solvers._qp_kernels._adjoint_pass` with this
 step in place of the formed model's products (diagonal weights only: a dense ``Q`` would
@@ -40,7 +41,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chain_recursions import _coriolis_apply
 
 
 @njit(cache=True)
@@ -97,38 +97,20 @@ def _step_solve(u, h, lam, y, offset):
     n = lam.shape[0]
     r0, r1, r2 = 0.0, 0.0, 0.0
     for a in range(n):
-        ya = (y[offset + a] - (u[a, 0] * r0 + u[a, 1] * r1 + u[a, 2] * r2)) / lam[a]
+        inv = 1.0 / lam[a]  # off the sweep's chain of dependent sums: it overlaps with it
+        ya = (y[offset + a] - (u[a, 0] * r0 + u[a, 1] * r1 + u[a, 2] * r2)) * inv
         y[offset + a] = ya
         r0 += h[a, 0] * ya
         r1 += h[a, 1] * ya
         r2 += h[a, 2] * ya
     r0, r1, r2 = 0.0, 0.0, 0.0
     for a in range(n - 1, -1, -1):
-        ya = (y[offset + a] - (h[a, 0] * r0 + h[a, 1] * r1 + h[a, 2] * r2)) / lam[a]
+        inv = 1.0 / lam[a]
+        ya = (y[offset + a] - (h[a, 0] * r0 + h[a, 1] * r1 + h[a, 2] * r2)) * inv
         y[offset + a] = ya
         r0 += u[a, 0] * ya
         r1 += u[a, 1] * ya
         r2 += u[a, 2] * ya
-
-
-@njit(cache=True, inline="always")
-def _mass_apply(d, u, w, x, offset, out):
-    """``out = D x[offset:offset + N]`` from :func:`joint_generators`, two sweeps."""
-    n = d.shape[0]
-    r0, r1, r2 = 0.0, 0.0, 0.0  # sum_(j < i) w_j x_j
-    for i in range(n):
-        xi = x[offset + i]
-        out[i] = d[i] * xi + u[i, 0] * r0 + u[i, 1] * r1 + u[i, 2] * r2
-        r0 += w[i, 0] * xi
-        r1 += w[i, 1] * xi
-        r2 += w[i, 2] * xi
-    r0, r1, r2 = 0.0, 0.0, 0.0  # sum_(j > i) u_j x_j
-    for i in range(n - 1, -1, -1):
-        xi = x[offset + i]
-        out[i] += w[i, 0] * r0 + w[i, 1] * r1 + w[i, 2] * r2
-        r0 += u[i, 0] * xi
-        r1 += u[i, 1] * xi
-        r2 += u[i, 2] * xi
 
 
 @njit(cache=True)
@@ -142,7 +124,8 @@ def chain_operator(l, f, kappa, friction, kp, kd, b, tau, r_diag, q0, qd0, dt):
     torque level; ``b (N,)`` the input's gain, ``K_p`` or ones; ``tau (N,)`` the constant
     torque; ``r_diag (N,)`` the input weight's diagonal), and ``D0``'s own Cholesky factor
     ``(h0, lam0)``, the mass coordinates ``T0``, with each joint's damping there,
-    ``diag(T0^-1 (F_v + K_d) T0^-T)`` (:func:`chain_mass_blocks`)."""
+    ``diag(T0^-1 (F_v + K_d) T0^-T)`` (:func:`chain_mass_blocks`), and last the
+    absolute-angle diagonal ``kappa`` (the pass's products, :func:`_explicit_apply`)."""
     n = q0.shape[0]
     th = np.cumsum(q0)
     c, s = np.cos(th), np.sin(th)
@@ -154,19 +137,55 @@ def chain_operator(l, f, kappa, friction, kp, kd, b, tau, r_diag, q0, qd0, dt):
     h0, lam0 = np.empty((n, 3)), np.empty(n)  # D0's own factor: the mass coordinates' T0
     ok = ok and step_factor(d, np.zeros(n), u, w, h0, lam0)
     damping = _inverse_weights(u, h0, lam0, friction + kd) if ok else np.zeros(n)
-    return (l, f, c, s, np.cumsum(qd0), d, u, w, h, lam, kp, b, tau, r_diag, dt, h0, lam0, damping), ok
+    return (l, f, c, s, np.cumsum(qd0), d, u, w, h, lam, kp, b, tau, r_diag, dt, h0, lam0, damping, kappa), ok
 
 
 @njit(cache=True, inline="always")
-def _step(l, f, c, s, wa, d, u, w, h, lam, dt, kp, b, tau, x, k, U, srow, X, y, z, r, zeros):
+def _explicit_apply(l, f, kappa, c, s, wa, dt, v, offset, transpose, y, out):
+    """``out = (D0 - dt C0) v[offset:offset + N]``, or with ``transpose`` ``(D0 - dt C0')
+    v``, in two sweeps (``y (N,)`` work). In absolute angles ``D0 - dt C0 = L' (K - dt S
+    W) L`` and ``D0 - dt C0' = L' (K + dt W S) L`` (``S = M o sin(theta_a - theta_b)``,
+    ``W`` the absolute rates): the cosine's and the sine's running sums merge, two a
+    sweep, and ``L``, ``L'`` ride along as a prefix and a suffix sum."""
+    n = c.shape[0]
+    acc, a1, a2 = 0.0, 0.0, 0.0
+    for a in range(n):  # y = L v, and the part below the diagonal
+        acc += v[offset + a]
+        y[a] = acc
+        t = 0.0 if transpose else dt * wa[a] * acc
+        if transpose:  # f_a [(c_a + dt w_a s_a) sum l c y + (s_a - dt w_a c_a) sum l s y]
+            out[a] = f[a] * ((c[a] + dt * wa[a] * s[a]) * a1 + (s[a] - dt * wa[a] * c[a]) * a2) + kappa[a] * acc
+            a1 += l[a] * c[a] * acc
+            a2 += l[a] * s[a] * acc
+        else:  # f_a [c_a sum l (c y + s t) + s_a sum l (s y - c t)], t = dt w y
+            out[a] = f[a] * (c[a] * a1 + s[a] * a2) + kappa[a] * acc
+            a1 += l[a] * (c[a] * acc + s[a] * t)
+            a2 += l[a] * (s[a] * acc - c[a] * t)
+    a1, a2, tail = 0.0, 0.0, 0.0
+    for a in range(n - 1, -1, -1):  # the part above the diagonal, then L' (a suffix sum)
+        ya = y[a]
+        if transpose:
+            out[a] += l[a] * ((c[a] + dt * wa[a] * s[a]) * a1 + (s[a] - dt * wa[a] * c[a]) * a2)
+            a1 += f[a] * c[a] * ya
+            a2 += f[a] * s[a] * ya
+        else:
+            t = dt * wa[a] * ya
+            out[a] += l[a] * (c[a] * a1 + s[a] * a2)
+            a1 += f[a] * (c[a] * ya + s[a] * t)
+            a2 += f[a] * (s[a] * ya - c[a] * t)
+        tail += out[a]
+        out[a] = tail
+
+
+@njit(cache=True, inline="always")
+def _step(l, f, kappa, c, s, wa, u, h, lam, dt, kp, b, tau, x, k, U, srow, X, y, r):
     """``x <- step(x, U[srow])`` and ``X[k + 1] = x``: ``r = (D0 - dt C0) v + dt (b o u
     - K_p q + tau)``, ``v+ = M^-1 r``, ``q+ = q + dt v+`` (``tau (N,)`` the constant
     torque, zero in a homogeneous pass; ``x (2N,)`` a buffer, not a view of ``X``)."""
-    n = d.shape[0]
-    _coriolis_apply(l, f, zeros, c, s, wa, x, n, False, y, z)  # C0 v
-    _mass_apply(d, u, w, x, n, r)  # D0 v
+    n = c.shape[0]
+    _explicit_apply(l, f, kappa, c, s, wa, dt, x, n, False, y, r)
     for a in range(n):
-        r[a] += dt * (b[a] * U[srow, a] - kp[a] * x[a] + tau[a] - z[a])
+        r[a] += dt * (b[a] * U[srow, a] - kp[a] * x[a] + tau[a])
     _step_solve(u, h, lam, r, 0)
     for a in range(n):
         x[a] += dt * r[a]
@@ -188,11 +207,11 @@ def chain_adjoint_pass(chain, x0, x_ref, u_ref, q_diag, Q_f, seg, U, X, grad, ho
     dt lam_q`` and ``nu = M^-1 mu``, ``A' lam = (lam_q - dt K_p nu, (D0 - dt C0') nu)`` and
     ``B' lam = dt b o nu``."""
     l, f, c, s, wa, d, u, w, h, lam, kp, b, tau, r_diag, dt = chain[:15]
+    kappa = chain[18]
     n = d.shape[0]
     H = seg.shape[0]
     moving_x, moving_u = x_ref.shape[0] > 1, u_ref.shape[0] > 1
-    zeros = np.zeros(n)
-    y, z, r = np.empty(n), np.empty(n), np.empty(n)
+    y, r = np.empty(n), np.empty(n)
     t = np.empty(n)
     for a in range(n):
         t[a] = hom * tau[a]
@@ -201,7 +220,7 @@ def chain_adjoint_pass(chain, x0, x_ref, u_ref, q_diag, Q_f, seg, U, X, grad, ho
         x[a] = hom * x0[a]
         X[0, a] = x[a]
     for k in range(H):
-        _step(l, f, c, s, wa, d, u, w, h, lam, dt, kp, b, t, x, k, U, seg[k], X, y, z, r, zeros)
+        _step(l, f, kappa, c, s, wa, u, h, lam, dt, kp, b, t, x, k, U, seg[k], X, y, r)
     grad[:, :] = 0.0
     cost = 0.0
     lq, lv = np.empty(n), np.empty(n)  # the costate lam_(k+1)
@@ -231,15 +250,14 @@ def chain_adjoint_pass(chain, x0, x_ref, u_ref, q_diag, Q_f, seg, U, X, grad, ho
         _step_solve(u, h, lam, nu, 0)
         for a in range(n):
             grad[sk, a] += dt * b[a] * nu[a]
-        _coriolis_apply(l, f, zeros, c, s, wa, nu, 0, True, y, z)  # C0' nu
-        _mass_apply(d, u, w, nu, 0, r)  # D0 nu
+        _explicit_apply(l, f, kappa, c, s, wa, dt, nu, 0, True, y, r)  # (D0 - dt C0') nu
         kx = k if moving_x else 0
         for a in range(n):
             eq = X[k, a] - hom * x_ref[kx, a]
             ev = X[k, n + a] - hom * x_ref[kx, n + a]
             cost += q_diag[a] * eq * eq + q_diag[n + a] * ev * ev
             lq[a] = 2.0 * q_diag[a] * eq + lq[a] - dt * kp[a] * nu[a]
-            lv[a] = 2.0 * q_diag[n + a] * ev + r[a] - dt * z[a]
+            lv[a] = 2.0 * q_diag[n + a] * ev + r[a]
     return cost
 
 

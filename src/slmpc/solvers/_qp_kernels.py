@@ -1684,7 +1684,7 @@ def _no_chain():
     model."""
     return (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
             np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0,
-            np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+            np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
 
 
 @njit(cache=True, inline="always")
