@@ -115,11 +115,19 @@ def chain_inverse_diagonals(l, f, kappa, q, qd):
     n = q.shape[0]
     th = np.cumsum(q)
     c, s = np.cos(th), np.sin(th)
-    w = np.cumsum(qd)  # absolute rates
     h, lam = np.empty((n, 2)), np.empty(n)
-    delta, gamma = np.zeros(n), np.zeros(n)
     if not _absolute_factor(l, f, kappa, c, s, h, lam):
-        return delta, gamma, False
+        return np.zeros(n), np.zeros(n), False
+    delta, gamma = _inverse_diagonals(l, f, c, s, np.cumsum(qd), h, lam)
+    return delta, gamma, True
+
+
+@njit(cache=True)
+def _inverse_diagonals(l, f, c, s, w, h, lam):
+    """:func:`chain_inverse_diagonals` from the cosines and sines of the absolute angles,
+    the absolute rates ``w`` and the factor ``(h, lam)`` (``_absolute_factor``)."""
+    n = c.shape[0]
+    delta, gamma = np.zeros(n), np.zeros(n)
     Phi, omega, kdiag, ksub = _transitions(f, c, s, h, lam)
     for j in range(n):
         delta[j] = kdiag[j] + ((kdiag[j - 1] - 2.0 * ksub[j]) if j > 0 else 0.0)
@@ -159,7 +167,7 @@ def chain_inverse_diagonals(l, f, kappa, q, qd):
         z[i] = kss * w[i]
     for j in range(n):
         gamma[j] = rho[j] - ((rho[j - 1] - z[j - 1]) if j > 0 else 0.0)
-    return delta, gamma, True
+    return delta, gamma
 
 
 @njit(cache=True)
@@ -175,16 +183,16 @@ def chain_coupled_torque_blocks(l, f, kappa, friction, mu, gravity, kp, kd, gain
     q, qd = x[:n], x[n:]
     Ab, Bb, cb = np.zeros((n, 2, 2)), np.zeros((n, 2, 1)), np.zeros((n, 2))
     extra = np.zeros((n, 2))
-    delta, gamma, ok = chain_inverse_diagonals(l, f, kappa, np.ascontiguousarray(q), np.ascontiguousarray(qd))
-    if not ok:
-        return Ab, Bb, cb, extra, False
     th = np.cumsum(q)
     c, s = np.cos(th), np.sin(th)
+    w = np.cumsum(qd)  # absolute rates
     h, lam = np.empty((n, 2)), np.empty(n)
-    _absolute_factor(l, f, kappa, c, s, h, lam)
+    if not _absolute_factor(l, f, kappa, c, s, h, lam):
+        return Ab, Bb, cb, extra, False
+    delta, gamma = _inverse_diagonals(l, f, c, s, w, h, lam)
     # r = D^-1 (b o u - K_p q - (C + F_v + K_d) q' + g_hat - g)
     y, r = np.empty(n), np.empty(n)
-    _coriolis_apply(l, f, friction, c, s, np.cumsum(qd), x, n, False, y, r)
+    _coriolis_apply(l, f, friction, c, s, w, x, n, False, y, r)
     acc = 0.0
     g0 = np.empty(n)
     for a in range(n - 1, -1, -1):
