@@ -577,8 +577,9 @@ class QPSolver(Solver):
         ``Ad``): compiled, the iterations pass over it in ``O(N)`` a step
         (``_qp_kernels.cooperate_chain``); otherwise over the same model formed."""
         Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, full_lo, full_hi = coupled
-        applied = semi = isinstance(Ad, SemiImplicitStep)  # coupling_model="semi_implicit"
-        step_model = Ad
+        applied = isinstance(Ad, SemiImplicitStep)  # coupling_model="semi_implicit", applied
+        semi = applied or (full is not None and full.model.method == "semi_implicit")  # or formed
+        step_model = Ad if applied else None
         nu = R.shape[2]
         seg = segment_layout(horizon, S)[0]
         jit = self._use_jit() or full is None
@@ -649,10 +650,11 @@ class QPSolver(Solver):
                 def box(Pb, qb, lob, hib, zb):
                     return box_qp(Pb, qb, lob, hib, np.clip(zb, lob, hib), *eps, self.max_iter)[0]
 
+                # the semi-implicit model's mass coordinates: its joints' double-integrator blocks
+                own = None if step_model is None or not mass else double_integrator_blocks(
+                    coordinates, Q[0], R[0], Q_f[0], seg, S, step_model.dt, step_model.parts.arm.friction)
                 run = cooperate(P[0], q[0], float(const[0]), lo, hi, start, var, mask, iterations, box, blocks,
-                                coordinates, None if not (semi and mass) else double_integrator_blocks(
-                                    coordinates, Q[0], R[0], Q_f[0], seg, S, step_model.dt,
-                                    step_model.parts.arm.friction))
+                                coordinates, own)
             U = np.minimum(np.maximum(run.z.reshape(S, nu), full_lo[0]), full_hi[0])
             if jit and (full is None or full.state_limits is None):  # compiled: the NumPy rollout costs more
                 costs, X = _kernels().rollout_blocks(Ad, Bd, cd, x0, x_refs, u_refs, Q, R, Q_f, seg, U[None])
