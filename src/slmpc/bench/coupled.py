@@ -483,6 +483,30 @@ def plot_conditioning(conditioning: dict, out_dir) -> Path:
     return save_figure(fig, Path(out_dir) / "iterations.png")
 
 
+def plot_semi_implicit(semi: dict, out_dir) -> Path:
+    """The semi_implicit section against N, log-log: one iteration (left) and the whole
+    step with one iteration (right), formed and applied, for each configuration, with a
+    line of slope 1 for the eye. Written to ``out_dir/semi_implicit.png``."""
+    from slmpc.reporting import pyplot, save_figure
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    colors = dict(zip(semi["sizes"], ("C0", "C1", "C2")))
+    for ax, key, title in ((axes[0], "per_iteration_ms", "one cooperative iteration"),
+                           (axes[1], "step_ms", "whole step, one iteration (median)")):
+        for name, per in semi["sizes"].items():
+            N = np.array([float(n) for n in per])
+            for model, line, label in (("fixed_state", "--", "formed"), ("semi_implicit", "-", "applied, O(N)")):
+                ax.loglog(N, [per[n][model][key] for n in per], line, marker="o", ms=3, color=colors[name],
+                          label=f"{name}: {label}")
+        ref = np.array([N[0], N[-1]])
+        lowest = min(min(r[m][key] for m in ("fixed_state", "semi_implicit")) for r in semi["sizes"][name].values())
+        ax.loglog(ref, lowest * ref / ref[0], ":", color="0.5", label="slope 1")
+        ax.set(title=title, xlabel="joints N", ylabel="ms")
+    axes[0].legend(fontsize=6)
+    return save_figure(fig, Path(out_dir) / "semi_implicit.png")
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -675,6 +699,7 @@ def main(argv=None) -> dict:
                      "inner PD: products a step (time vs dense)"), free)
     if "semi_implicit" in result:
         _print_semi_implicit(console, result["semi_implicit"])
+        console.print(f"wrote {plot_semi_implicit(result['semi_implicit'], args.out)}")
     if "conditioning" in result:
         _print_conditioning(console, result["conditioning"])
         console.print(f"wrote {plot_conditioning(result['conditioning'], args.out)}")
