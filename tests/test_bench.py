@@ -154,3 +154,24 @@ def test_coupled_matrix_free_section_counts_and_extrapolates():
     for model in ("torque", "inner PD"):
         N, count = out["break_even"][model], out["sizes"][8]["products_per_step"][model]
         assert N > 0 and count * (a + b * N) == pytest.approx(c * N * N)
+
+
+def test_coupled_semi_implicit_section_runs_both_models_and_plots(tmp_path):
+    """The semi_implicit section on two small chains: every configuration has both
+    coupled models' iteration, set-up and whole-step figures, the fits, and the figure."""
+    from slmpc.bench import coupled
+
+    out = coupled.measure_semi_implicit(sizes=(4, 8), repeats=1, steps=4)
+    assert set(out["sizes"]) == {"inner PD, input coordinates", "torque, mass coordinates",
+                                 "torque, mass coordinates, unbounded"}
+    for per in out["sizes"].values():
+        assert set(per) == {4, 8}
+        for row in per.values():
+            for model in ("fixed_state", "semi_implicit"):
+                r = row[model]
+                assert r["iterations_timed"] >= 1
+                assert all(r[k] > 0 for k in ("per_iteration_ms", "setup_ms", "step_ms", "step_p99_ms"))
+                assert r["step_p99_ms"] >= r["step_ms"]
+    fit = out["fits"]["inner PD, input coordinates"]
+    assert set(fit["semi_implicit_per_iteration_fit"]["quadratic_share"]) == {4, 8}
+    assert coupled.plot_semi_implicit(out, tmp_path).exists()
